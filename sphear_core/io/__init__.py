@@ -1,0 +1,1 @@
+"""File I/O: model files (npz + JSON header, no pickle), meshes and images."""
