@@ -34,6 +34,7 @@ def new_mesh(name: str, vertices: np.ndarray, faces: np.ndarray):
         raise ShapeError(f"vertices must have shape (V, 3), got {V.shape}")
     if F.ndim != 2 or F.shape[1] != 3:
         raise ShapeError(f"faces must have shape (F, 3), got {F.shape}")
+    check_finite(V, "vertices")
     me = bpy.data.meshes.new(name)
     me.vertices.add(len(V))
     me.vertices.foreach_set("co", to_blender_axes(V).ravel())
@@ -51,6 +52,7 @@ def set_vertices(mesh, vertices: np.ndarray) -> None:
     V = np.asarray(vertices, np.float32)
     if V.shape != (len(mesh.vertices), 3):
         raise ShapeError(f"vertices must have shape ({len(mesh.vertices)}, 3), got {V.shape}")
+    check_finite(V, "vertices")
     mesh.vertices.foreach_set("co", to_blender_axes(V).ravel())
     mesh.update()
 
@@ -60,3 +62,72 @@ def get_vertices(mesh) -> np.ndarray:
     out = np.empty(len(mesh.vertices) * 3, np.float32)
     mesh.vertices.foreach_get("co", out)
     return from_blender_axes(out.reshape(-1, 3))
+
+
+def get_evaluated_vertices(obj, depsgraph) -> np.ndarray:
+    """Vertex positions (V, 3), SPHEAR axes, of ``obj`` after modifiers and shape keys.
+
+    In the object's local space (the armature deform included), the space LBS works in.
+    """
+    ob_eval = obj.evaluated_get(depsgraph)
+    mesh = ob_eval.to_mesh()
+    try:
+        return get_vertices(mesh)
+    finally:
+        ob_eval.to_mesh_clear()
+
+
+def check_finite(arr: np.ndarray, name: str) -> np.ndarray:
+    """Refuse NaN/inf before anything reaches bpy data: a bad value never corrupts a mesh."""
+    from sphear_core.errors import InputError
+
+    a = np.asarray(arr)
+    if not np.all(np.isfinite(a)):
+        raise InputError(f"{name} contains NaN or inf ({int((~np.isfinite(a)).sum())} entries); nothing was written")
+    return a
+
+
+def set_corner_uv(mesh, name: str, uv: np.ndarray):
+    """Create or overwrite the UV map ``name`` from per-corner UVs (F * 3, 2) in loop order."""
+    uvs = np.asarray(uv, np.float32)
+    if uvs.shape != (len(mesh.loops), 2):
+        raise ShapeError(f"uv must have shape ({len(mesh.loops)}, 2), got {uvs.shape}")
+    layer = mesh.uv_layers.get(name) or mesh.uv_layers.new(name=name)
+    layer.data.foreach_set("uv", uvs.ravel())
+    return layer
+
+
+def set_int_attribute(mesh, name: str, domain: str, values: np.ndarray):
+    """Create or overwrite an INT attribute on ``domain`` ('POINT' or 'FACE')."""
+    vals = np.asarray(values, np.int32).ravel()
+    n = len(mesh.vertices) if domain == "POINT" else len(mesh.polygons)
+    if vals.shape != (n,):
+        raise ShapeError(f"{name} must have {n} values on {domain}, got {vals.shape}")
+    attr = mesh.attributes.get(name) or mesh.attributes.new(name=name, type="INT", domain=domain)
+    attr.data.foreach_set("value", vals)
+    return attr
+
+
+def get_int_attribute(mesh, name: str) -> np.ndarray:
+    attr = mesh.attributes[name]
+    out = np.empty(len(attr.data), np.int32)
+    attr.data.foreach_get("value", out)
+    return out
+
+
+def set_face_materials(mesh, material_index: np.ndarray) -> None:
+    """Per-face material slot indices (F,)."""
+    idx = np.asarray(material_index, np.int32).ravel()
+    if idx.shape != (len(mesh.polygons),):
+        raise ShapeError(f"material_index must have shape ({len(mesh.polygons)},), got {idx.shape}")
+    mesh.polygons.foreach_set("material_index", idx)
+
+
+def get_face_materials(mesh) -> np.ndarray:
+    out = np.empty(len(mesh.polygons), np.int32)
+    mesh.polygons.foreach_get("material_index", out)
+    return out
+
+
+def set_smooth(mesh, smooth: bool = True) -> None:
+    mesh.polygons.foreach_set("use_smooth", np.full(len(mesh.polygons), smooth, bool))
