@@ -3,6 +3,10 @@
     sphear info                       installed model components, versions and dims
     sphear template-sheet --out F     render the template contact sheet (PNG)
     sphear template-check             validate the template (topology, UVs, rig, landmarks)
+    sphear register --scan S --out D  register the template to a scan (or a folder of scans)
+    sphear data geometry --out D      make G's training set from ICT-FaceKit and MakeHuman (resumable)
+    sphear train geometry --data D --out M   train G (resumable from checkpoints)
+    sphear sample --n 16 --out D      sample heads from G: OBJ/PLY/GLB meshes and a contact sheet
 """
 
 from __future__ import annotations
@@ -94,6 +98,51 @@ def cmd_template_check(args) -> int:
     return 0 if rep.get("ok", False) else 1
 
 
+def cmd_register(args) -> int:
+    from tqdm import tqdm
+
+    from sphear_core.registration.pipeline import SCAN_SUFFIXES, register_file, register_folder
+    from sphear_core.template.template import load_template
+
+    template = None if args.template in (None, "default") else load_template(args.template)
+    scan = Path(args.scan)
+    kw = dict(template=template, landmarks=args.landmarks, steps=args.steps, seed=args.seed, device=args.device,
+              refine_landmarks=not args.no_refine)
+    if scan.is_dir():
+        n = sum(1 for p in scan.iterdir() if p.suffix.lower() in SCAN_SUFFIXES)
+        print(f"registering {n} scans from {scan} into {args.out} (finished ones are skipped)")
+        for row in register_folder(scan, args.out, **kw):
+            print(f"  {row['scan']}: {row['status']}")
+        return 0
+    bar = tqdm(total=args.steps, desc=f"register {scan.name}", unit="step")
+
+    def progress(step, steps, losses):
+        bar.n = step
+        bar.set_postfix({k: f"{v:.3g}" for k, v in list(losses.items())[:3]})
+        bar.refresh()
+
+    reg = register_file(scan, args.out, progress_callback=progress, **kw)
+    bar.close()
+    m = reg.metrics
+    print(f"wrote {args.out}: template->scan {m['template_to_scan_mm']['mean']:.3f} mm, "
+          f"scan->template {m['scan_to_template_mm']['mean']:.3f} mm, {m['seconds']:.0f} s")
+    for note in reg.report.notes:
+        print(f"  note: {note}")
+    return 0
+
+
+def _forward(fn_name: str):
+    """A sub-command whose options live in :mod:`sphear_core.geometry.cli` (it parses the rest of the line)."""
+
+    def run(args) -> int:
+        from sphear_core.geometry import cli as geometry_cli
+
+        rest = list(args.rest)
+        return getattr(geometry_cli, fn_name)(rest[1:] if rest[:1] == ["--"] else rest)
+
+    return run
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="sphear", description="SPHEAR: a complete statistical 3D head model")
     ap.add_argument("-v", "--verbose", action="store_true", help="log progress")
@@ -113,10 +162,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--shared", default=None, help="../shared/data, for the 68-landmark check against ICT")
     p.add_argument("--no-landmarks", action="store_true", help="skip the FaceMesh render-and-detect check")
     p.set_defaults(func=cmd_template_check)
+    p = sub.add_parser("register", help="register the template to a scan (or a folder of scans, resumable)")
+    p.add_argument("--scan", required=True, help="scan file (.obj .ply .glb .gltf .stl) or a folder of them")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--template", default="default", help="template file, or 'default'")
+    p.add_argument("--landmarks", default="auto", help="'auto' (render + FaceMesh + triangulate) or a (478, 3) .npy")
+    p.add_argument("--steps", type=int, default=10000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--no-refine", action="store_true", help="skip the surface refinement of auto landmarks")
+    p.set_defaults(func=cmd_register)
+    for name, target, fn, text in (("data", "geometry", "make_data_main", "make a model's training data"),
+                                   ("train", "geometry", "train_geometry_main", "train a model component"),
+                                   ("sample", None, "sample_main", "sample random heads from G (meshes + contact sheet)")):
+        p = sub.add_parser(name, help=text + (f" ('{name} {target} --help' for its options)" if target else
+                                               " ('sample --help' for its options)"), add_help=False)
+        if target:
+            p.add_argument("what", choices=[target], help=f"which component ({target})")
+        p.add_argument("rest", nargs=argparse.REMAINDER, help="options of the sub-command")
+        p.set_defaults(func=_forward(fn))
     return ap
 
 
+_FORWARDED = (("sample",), ("train", "geometry"), ("data", "geometry"))
+
+
 def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    for words in _FORWARDED:  # their options (and --help) belong to sphear_core.geometry.cli
+        if tuple(argv[: len(words)]) == words:
+            argv = [words[0]] + ([words[1]] if len(words) > 1 else []) + ["--"] + argv[len(words):]
+            break
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(message)s")
     from sphear_core.errors import SphearError

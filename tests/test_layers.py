@@ -46,7 +46,7 @@ def test_library_never_prints():
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1] / "sphear_core"
-    allowed = {"cli.py", "build.py"}
+    allowed = {"cli.py", "build.py", "source_maps.py"}  # command-line entry points
     offenders = []
     for f in root.rglob("*.py"):
         if f.name in allowed:

@@ -143,3 +143,9 @@ def test_template_file_is_checked_against_its_hash(tmp_path):
     with pytest.raises(ModelFileError, match="does not match its arrays"):
         load_template(p)
     assert (DEFAULT_TEMPLATE_DIR / TEMPLATE_FILE).is_file()
+
+
+def test_zero_dimensional_arrays_round_trip(tmp_path):
+    p = save_model_file(tmp_path / "s.npz", {"s": np.array(3.5), "v": np.arange(3)}, component="x")
+    mf = load_model_file(p)
+    assert mf["s"].shape == () and float(mf["s"]) == 3.5

@@ -49,7 +49,7 @@ class ModelFile:
 
 
 def _digest(arr: np.ndarray) -> str:
-    return hashlib.sha256(np.ascontiguousarray(arr).tobytes()).hexdigest()
+    return hashlib.sha256(np.asarray(arr, order="C").tobytes()).hexdigest()
 
 
 def save_model_file(path, arrays: Mapping[str, np.ndarray], *, component: str, dims: Mapping | None = None,
@@ -89,7 +89,7 @@ def save_model_file(path, arrays: Mapping[str, np.ndarray], *, component: str, d
         zf.writestr(member(HEADER_MEMBER), json.dumps(header, indent=1, sort_keys=True))
         for name, arr in arrays.items():
             buf = io.BytesIO()
-            np.lib.format.write_array(buf, np.ascontiguousarray(arr), allow_pickle=False)
+            np.lib.format.write_array(buf, np.asarray(arr, order="C"), allow_pickle=False)  # keeps 0-d arrays 0-d
             zf.writestr(member(f"{name}.npy"), buf.getvalue())
     os.replace(tmp, path)
     return path

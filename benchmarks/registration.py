@@ -1,0 +1,227 @@
+"""Registration benchmark: spherical registration vs landmark Procrustes, NR-ICP and DT-style NR-ICP.
+
+Targets are ICT-FaceKit identities (neutral, and with random sparse ARKit expressions), capped,
+re-tessellated at 2 mm to an unrelated topology, in three variants: clean, scanner-like noise
+(sigma 0.2 mm) and holes (under the chin and at both ears). Ground-truth correspondence of every
+template skin vertex is known exactly (the template was built on ICT's surface). All methods get
+the same automatic landmarks (16 views, FaceMesh, triangulation, surface refinement).
+
+    python benchmarks/registration.py --n 5 --variants clean noise holes --steps 3000 --out benchmarks/results/registration
+
+Per-target results are cached as JSON (the benchmark resumes); the script prints a table like
+the paper's Tab. 2, writes ``registration.json`` and a per-vertex error heat-map PNG.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from sphear_core.ops.proximity import SurfaceProjector  # noqa: E402
+from sphear_core.registration import baselines  # noqa: E402
+from sphear_core.registration.synthetic import make_target  # noqa: E402
+from sphear_core.template.sources import load_ict  # noqa: E402
+from sphear_core.template.template import load_template  # noqa: E402
+
+FACE_PARTS = ("face", "lips", "ear_left", "ear_right")
+METHODS = ("sr", "procrustes", "nricp", "dt")
+LABELS = {"sr": "SR (ours)", "procrustes": "Procrustes", "nricp": "NR-ICP (amberg)", "dt": "DT-style (sumner)"}
+
+
+def evaluate(template, R, tgt, lm_scan_gt, P_scan) -> dict:
+    """Correspondence error on the face region and all outer skin, surface distances, landmark error (mm)."""
+    n = len(R)
+    vp = template.vertex_part[:n]
+    valid = tgt.gt_valid[:n]
+    face = valid & np.isin(vp, [template.part_id(p) for p in FACE_PARTS])
+    outer = valid & np.isin(vp, [template.part_id(p) for p in FACE_PARTS + ("scalp", "neck")])
+    err = np.linalg.norm(R - tgt.gt_vertices[:n], axis=1) * 1e3
+    skin_F = template.faces[template.skin_faces]
+    d_t2s = SurfaceProjector(tgt.vertices, tgt.faces).project(R[face])[3] * 1e3
+    rng = np.random.default_rng(0)
+    sample = tgt.vertices[rng.choice(len(tgt.vertices), size=min(20000, len(tgt.vertices)), replace=False)]
+    # scan->template on the part of the scan the face region covers
+    face_F = skin_F[np.isin(template.face_part[template.skin_faces], [template.part_id(p) for p in FACE_PARTS])]
+    gt_face = SurfaceProjector(np.nan_to_num(tgt.gt_vertices[:n]), face_F)  # the face region on the target
+    near_face = gt_face.project(sample)[3] < 2e-3
+    d_s2t = SurfaceProjector(R, face_F).project(sample[near_face])[3] * 1e3
+    lm_err = np.linalg.norm(P_scan[:468] - lm_scan_gt[:468], axis=1) * 1e3
+    return {
+        "corr_face_mean": float(err[face].mean()), "corr_face_median": float(np.median(err[face])),
+        "corr_outer_mean": float(err[outer].mean()), "corr_outer_median": float(np.median(err[outer])),
+        "t2s_mean": float(d_t2s.mean()), "s2t_mean": float(d_s2t.mean()),
+        "landmark_mean": float(np.nanmean(lm_err)), "landmark_median": float(np.nanmedian(lm_err)),
+        "landmark_per_point_mm": np.nan_to_num(lm_err, nan=-1.0).astype(np.float32).tolist(),
+        "per_vertex_error_mm": err.astype(np.float32).tolist(),
+    }
+
+
+def gt_landmarks(template, tgt):
+    """Ground-truth 478 landmark positions on the target: the template's (face, bary) on the GT vertices."""
+    face, bary = template.landmarks478
+    tri = np.nan_to_num(tgt.gt_vertices)[template.faces[face]]
+    return np.einsum("lk,lkd->ld", bary, tri)
+
+
+def run_target(template, ict, idx, variant, expression, args, cache: Path) -> dict:
+    name = f"{variant}_{'expr' if expression else 'neutral'}_{idx:02d}"
+    out = cache / f"{name}.json"
+    if out.is_file():
+        return json.loads(out.read_text())
+    from sphear_core.registration.pipeline import register, scan_landmarks_auto
+
+    seed = 1000 * (1 + ["clean", "noise", "holes"].index(variant)) + 100 * int(expression) + idx
+    tgt = make_target(ict, template, np.random.default_rng(seed), name=name, expression=expression, variant=variant)
+    t0 = time.time()
+    P, lm_info = scan_landmarks_auto(tgt.vertices, tgt.faces, refine=not args.no_refine,
+                                     refine_steps=args.refine_steps, seed=seed)
+    t_lm = time.time() - t0
+    lm_gt = gt_landmarks(template, tgt)
+    result = {"name": name, "variant": variant, "expression": expression, "info": tgt.info,
+              "landmarks": {**lm_info, "seconds": t_lm}, "methods": {}}
+    face, bary = template.landmarks478
+    tV = template.vertices.astype(np.float64)
+    n_skin = int(template.faces[template.skin_faces].max()) + 1
+    skin_F = template.faces[template.skin_faces]
+    ok = np.isfinite(P).all(1)
+    ok[468:] = False
+    Pm = np.where(ok[:, None], P, np.nan)
+    for method in args.methods:
+        t0 = time.time()
+        if method == "sr":
+            reg = register(tgt.vertices, tgt.faces, landmarks=P, steps=args.steps, seed=seed,
+                           prior=None if args.no_prior else "default")
+            R = reg.vertices
+        elif method == "procrustes":
+            R = baselines.procrustes_only(tV[:n_skin], skin_F, face[:468], bary[:468], Pm[:468])
+        else:
+            R = baselines.nricp("amberg" if method == "nricp" else "sumner", tV[:n_skin], skin_F, tgt.vertices,
+                                tgt.faces, face[:468], bary[:468], Pm[:468])
+        dt = time.time() - t0
+        m = evaluate(template, R, tgt, lm_gt, P)
+        m["seconds"] = dt
+        result["methods"][method] = m
+        print(f"  {name} {method:10s} corr(face) {m['corr_face_mean']:.3f} mm  s2t {m['s2t_mean']:.3f} mm  "
+              f"{dt:.0f} s", flush=True)
+    tmp = out.with_name(f".{out.name}.{os.getpid()}")
+    tmp.write_text(json.dumps(result))
+    os.replace(tmp, out)
+    return result
+
+
+def heatmap(template, results, method: str, path: Path):
+    """Mean per-vertex correspondence error of ``method`` over all targets, painted on the template."""
+    from sphear_core.io.png import write_png
+    from sphear_core.render import contact_sheet, look_at, shade
+
+    errs = [np.array(r["methods"][method]["per_vertex_error_mm"]) for r in results if method in r["methods"]]
+    e = np.nanmean(np.stack(errs), axis=0)
+    n = len(e)
+    F = template.faces[template.skin_faces]
+    V = template.vertices[:n].astype(np.float64)
+    vmax = 2.0
+    t = np.clip(e / vmax, 0, 1)
+    col = np.stack([np.clip(1.5 * t, 0, 1), np.clip(1.5 - np.abs(3 * t - 1.5), 0, 1), np.clip(1.5 - 1.5 * t, 0, 1)], 1)
+    ims = []
+    for yaw in (0.0, 45.0, 90.0):
+        a = np.radians(yaw)
+        cam = look_at(0.7 * np.array([np.sin(a), 0.05, np.cos(a)]), np.zeros(3), fov_deg=26, width=360, height=360)
+        ims.append(shade(V, F, cam, vertex_colors=col, supersample=2))
+    bar = np.ones((24, 360 * 3 + 8, 3))
+    x = np.linspace(0, 1, bar.shape[1])
+    bar[4:20] = np.stack([np.clip(1.5 * x, 0, 1), np.clip(1.5 - np.abs(3 * x - 1.5), 0, 1), np.clip(1.5 - 1.5 * x, 0, 1)], 1)
+    sheet = contact_sheet(ims, n_cols=3)
+    img = np.concatenate([sheet, bar[:, : sheet.shape[1]]], 0)
+    write_png(path, img)
+    return float(np.nanmean(e))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--n", type=int, default=5, help="targets per variant and expression state (neutral/expr)")
+    ap.add_argument("--variants", nargs="+", default=["clean", "noise", "holes"])
+    ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    ap.add_argument("--steps", type=int, default=3000, help="spherical registration steps")
+    ap.add_argument("--refine-steps", type=int, default=1000, help="A.1 embedding steps for landmark refinement")
+    ap.add_argument("--no-refine", action="store_true")
+    ap.add_argument("--no-prior", action="store_true", help="train from scratch (the paper's setting)")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "registration"))
+    args = ap.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    cache = out / "targets"
+    cache.mkdir(parents=True, exist_ok=True)
+    template, ict = load_template(), load_ict()
+    results = []
+    for variant in args.variants:
+        for expression in (False, True):
+            for i in range(args.n):
+                results.append(run_target(template, ict, i, variant, expression, args, cache))
+    # table like Tab. 2: method x (neutral, expression), per variant
+    rows = []
+    print(f"\nmean per-vertex correspondence error on the face (mm, mean +- std over targets); steps={args.steps}")
+    hdr = f"{'variant':8s} {'method':20s} {'neutral':>16s} {'expressions':>16s} {'s2t (clean)':>12s} {'t2s':>8s} {'lmk':>7s} {'sec':>7s}"
+    print(hdr)
+    summary = {}
+    for variant in args.variants:
+        for method in args.methods:
+            cells = {}
+            for expr in (False, True):
+                rs = [r["methods"][method] for r in results if r["variant"] == variant and r["expression"] == expr
+                      and method in r["methods"]]
+                if rs:
+                    v = np.array([x["corr_face_mean"] for x in rs])
+                    cells[expr] = (v.mean(), v.std(), len(v))
+            allr = [r["methods"][method] for r in results if r["variant"] == variant and method in r["methods"]]
+            if not allr:
+                continue
+            s2t = np.mean([x["s2t_mean"] for x in allr])
+            t2s = np.mean([x["t2s_mean"] for x in allr])
+            lmk = np.mean([x["landmark_mean"] for x in allr])
+            sec = np.median([x["seconds"] for x in allr])
+            fmt = lambda c: f"{c[0]:.3f} +- {c[1]:.3f}" if c else "-"  # noqa: E731
+            print(f"{variant:8s} {LABELS[method]:20s} {fmt(cells.get(False)):>16s} {fmt(cells.get(True)):>16s} "
+                  f"{s2t:12.3f} {t2s:8.3f} {lmk:7.2f} {sec:7.0f}")
+            summary[f"{variant}/{method}"] = {
+                "neutral_mean_mm": cells.get(False, (np.nan,))[0], "expression_mean_mm": cells.get(True, (np.nan,))[0],
+                "neutral_std_mm": cells.get(False, (0, np.nan))[1], "expression_std_mm": cells.get(True, (0, np.nan))[1],
+                "n_targets": len(allr),
+                "corr_face_median_mm": float(np.median([x["corr_face_median"] for x in allr])),
+                "s2t_mean_mm": s2t, "t2s_mean_mm": t2s, "landmark_mean_mm": lmk, "median_seconds": sec,
+            }
+            rows.append(summary[f"{variant}/{method}"])
+    if "sr" in args.methods and any("sr" in r["methods"] for r in results):
+        hm = heatmap(template, results, "sr", out / "heatmap_sr.png")
+        summary["heatmap_sr_mean_mm"] = hm
+    if "nricp" in args.methods and any("nricp" in r["methods"] for r in results):
+        heatmap(template, results, "nricp", out / "heatmap_nricp.png")
+    # per-landmark error of the automatic landmarks (the same for every method), by FaceMesh group
+    per = np.array([r["methods"][next(iter(r["methods"]))]["landmark_per_point_mm"] for r in results])
+    per = np.where(per < 0, np.nan, per)
+    groups = {k: float(np.nanmean(per[:, [i for i in v if i < 468]])) for k, v in template.landmark_groups.items()
+              if any(i < 468 for i in v)}
+    summary["auto_landmark_error_mm"] = {"mean": float(np.nanmean(per)), "median": float(np.nanmedian(per)),
+                                         "groups": groups}
+    print("automatic landmark error vs ground truth (mm): mean %.2f, median %.2f; by group: %s" % (
+        np.nanmean(per), np.nanmedian(per), ", ".join(f"{k} {v:.2f}" for k, v in groups.items())))
+    meta = {"steps": args.steps, "refine_steps": args.refine_steps, "prior": not args.no_prior,
+            "threads": args.threads, "n_per_cell": args.n, "cpu_count": os.cpu_count()}
+    (out / "registration.json").write_text(json.dumps({"meta": meta, "summary": summary}, indent=1, default=float))
+    print(f"wrote {out / 'registration.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

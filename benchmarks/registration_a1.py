@@ -1,0 +1,86 @@
+"""Single-surface sphere embedding (Supp. A.1, Tab. 5): reconstruction and normal error over all vertices.
+
+Surfaces: the ICT-FaceKit neutral head as a scanner sees it (outer skin, openings closed), and
+— the hard case — the same head with its mouth and eye sockets (the template's source).
+Architectures: Siren (ours), ReLU MLP, ReLU MLP with random Fourier features.
+
+    python benchmarks/registration_a1.py --steps 10000 --archs siren relu relu_rff --out benchmarks/results/registration_a1.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def surfaces(ict):
+    from sphear_core.registration.prior import close_openings
+    from sphear_core.template.skin import source_skin
+
+    tri = ict.triangles[ict.part_triangles("face", "head_and_neck")]
+    used = np.unique(tri)
+    remap = -np.ones(len(ict.vertices), np.int64)
+    remap[used] = np.arange(len(used))
+    scan_like = close_openings(ict.vertices[used].astype(np.float64), remap[tri])
+    src = source_skin(ict)
+    return {"ict_scan_like": scan_like, "ict_with_sockets": (src.vertices, src.faces)}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--steps", type=int, default=10000)
+    ap.add_argument("--archs", nargs="+", default=["siren", "relu", "relu_rff"])
+    ap.add_argument("--surfaces", nargs="+", default=["ict_scan_like", "ict_with_sockets"])
+    ap.add_argument("--lr", type=float, default=3e-4)
+    ap.add_argument("--w-reg-start", type=float, default=1e-3)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "registration_a1.json"))
+    args = ap.parse_args(argv)
+    import torch
+
+    from sphear_core.registration import fit_single
+    from sphear_core.template.sources import load_ict
+
+    torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    done = json.loads(out.read_text()) if out.is_file() else {"runs": {}}
+    surf = surfaces(load_ict())
+    for sname in args.surfaces:
+        V, F = surf[sname]
+        for arch in args.archs:
+            key = f"{sname}/{arch}/{args.steps}"
+            if key in done["runs"]:
+                continue
+            t0 = time.time()
+            emb = fit_single(V, F, steps=args.steps, arch=arch, lr=args.lr, w_reg_start=args.w_reg_start, seed=0)
+            R = emb.reconstruct(V.astype(np.float32)).astype(np.float64)
+            err = np.linalg.norm(R - V, axis=1) * 1e3
+            row = {"surface": sname, "arch": arch, "steps": args.steps, "vertices": len(V),
+                   "reconstruction_mm_mean": float(err.mean()), "reconstruction_mm_median": float(np.median(err)),
+                   "reconstruction_mm_p99": float(np.percentile(err, 99)),
+                   "normal_deg_mean": emb.normal_error_deg(V, F), "seconds": round(time.time() - t0, 1),
+                   "load_average": os.getloadavg()[0]}
+            done["runs"][key] = row
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(json.dumps(done, indent=1))
+            print(json.dumps(row), flush=True)
+    print(f"\n{'surface':18s} {'arch':9s} {'steps':>6s} {'rec mean':>9s} {'median':>7s} {'p99':>7s} {'normal':>7s} {'sec':>6s}")
+    for row in done["runs"].values():
+        print(f"{row['surface']:18s} {row['arch']:9s} {row['steps']:6d} {row['reconstruction_mm_mean']:9.3f} "
+              f"{row['reconstruction_mm_median']:7.3f} {row['reconstruction_mm_p99']:7.2f} {row['normal_deg_mean']:7.2f} "
+              f"{row['seconds']:6.0f}")
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

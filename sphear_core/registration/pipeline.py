@@ -1,0 +1,333 @@
+"""Registering the template to a raw head scan, end to end (paper §3.1, A.1, A.2).
+
+    reg = register(scan_V, scan_F)                 # automatic landmarks
+    reg.save("out/")                                # mesh, weights, landmarks, metrics, overlay
+
+Steps: check and clean the scan (units, NaNs, components), find its 478 FaceMesh landmarks
+(16 rendered views, detection, robust triangulation, then the surface-constrained refinement
+through the scan's own sphere embedding), learn the joint template/scan embedding, and decode
+the template's skin vertices with the scan's code: R = g(f(V_t, c_t), c_s).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from sphear_core._checks import check_shape
+from sphear_core.errors import InputError, MeshError
+from sphear_core.ops.topology import manifold_report
+
+log = logging.getLogger(__name__)
+
+MIN_LANDMARKS = 100  # of the 468 skin landmarks
+MAX_TRAIN_FACES = 2_000_000  # larger scans are subsampled to a point set for training
+HEAD_SIZE_M = (0.12, 0.8)  # plausible bounding-box diagonal of a head scan in metres
+
+
+@dataclass(frozen=True)
+class ScanReport:
+    """What was done to a scan before registration, and why."""
+
+    n_vertices: int
+    n_faces: int
+    unit_scale: float  # factor applied to bring the scan to metres
+    unit_guess: str
+    components: int
+    kept_component_faces: int
+    nonmanifold_edges: int
+    boundary_edges: int
+    subsampled: bool
+    notes: list = field(default_factory=list)
+
+
+def _components(F: np.ndarray, n: int) -> np.ndarray:
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]]])
+    _, lab = connected_components(coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)), directed=False)
+    return lab[F[:, 0]]
+
+
+def prepare_scan(vertices, faces, *, name: str = "scan") -> tuple[np.ndarray, np.ndarray, ScanReport]:
+    """Validate a scan and bring it to metres; keep its largest component.
+
+    Raises MeshError for no faces, NaN/inf vertices or out-of-range indices, naming ``name``.
+    """
+    V = np.asarray(vertices, np.float64)
+    F = np.asarray(faces)
+    if V.ndim != 2 or V.shape[1] != 3:
+        raise MeshError(f"{name}: vertices must have shape (V, 3), got {V.shape}")
+    if F.size == 0:
+        raise MeshError(f"{name}: the mesh has no faces (a point cloud cannot be registered)")
+    if F.ndim != 2 or F.shape[1] != 3:
+        raise MeshError(f"{name}: faces must have shape (F, 3), got {F.shape}")
+    F = F.astype(np.int64)
+    if F.min() < 0 or F.max() >= len(V):
+        raise MeshError(f"{name}: face indices outside [0, {len(V)})")
+    bad = ~np.isfinite(V).all(1)
+    if bad[np.unique(F)].any():
+        raise MeshError(f"{name}: {int(bad[np.unique(F)].sum())} vertices used by faces are NaN or inf")
+    notes = []
+    lab = _components(F, len(V))
+    n_comp = len(np.unique(lab))
+    if n_comp > 1:
+        tri = V[F]
+        area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+        comp_area = np.bincount(lab, weights=area)
+        keep = int(np.argmax(comp_area))
+        F = F[lab == keep]
+        notes.append(f"{n_comp} connected components; kept the largest ({comp_area[keep] / comp_area.sum():.1%} of the area)")
+        log.warning("%s: %s", name, notes[-1])
+    used = np.unique(F)
+    remap = -np.ones(len(V), np.int64)
+    remap[used] = np.arange(len(used))
+    V, F = V[used], remap[F]
+    diag = float(np.linalg.norm(np.ptp(V, axis=0)))
+    scale, unit = 1.0, "m"
+    for factor, u in ((1.0, "m"), (0.1, "dm"), (0.01, "cm"), (0.001, "mm")):
+        if HEAD_SIZE_M[0] <= diag * factor <= HEAD_SIZE_M[1]:
+            scale, unit = factor, u
+            break
+    else:
+        raise MeshError(f"{name}: bounding-box diagonal {diag:.4g} does not look like a head in m, dm, cm or mm")
+    if scale != 1.0:
+        V = V * scale
+        notes.append(f"scan looks like it is in {unit} (diagonal {diag:.4g}); scaled by {scale} to metres")
+        log.warning("%s: %s", name, notes[-1])
+    rep = manifold_report(F, len(V))
+    if rep.nonmanifold_edges:
+        notes.append(f"{rep.nonmanifold_edges} non-manifold edges: kept (training samples the surface, it needs no manifold)")
+    if rep.boundary_edges:
+        notes.append(f"{rep.boundary_edges} boundary edges (holes or an open neck)")
+    sub = len(F) > MAX_TRAIN_FACES
+    if sub:
+        notes.append(f"{len(F)} faces: training samples a fixed subset of {MAX_TRAIN_FACES} faces")
+    return V, F, ScanReport(len(V), len(F), scale, unit, n_comp, len(F), rep.nonmanifold_edges,
+                            rep.boundary_edges, sub, notes)
+
+
+def _train_faces(V, F, rng):
+    if len(F) <= MAX_TRAIN_FACES:
+        return F
+    tri = V[F]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    pick = rng.choice(len(F), size=MAX_TRAIN_FACES, replace=False, p=area / area.sum())
+    return F[np.sort(pick)]
+
+
+@dataclass
+class Registration:
+    """The template's skin placed on a scan, with everything that produced it."""
+
+    vertices: np.ndarray  # (V_skin, 3) registered skin vertices, metres
+    faces: np.ndarray  # (F_skin, 3) the template's skin faces
+    scan_landmarks: np.ndarray  # (478, 3), NaN where not found
+    template_landmarks: np.ndarray  # (478, 3) on the template
+    embedding: object  # PairEmbedding
+    metrics: dict
+    scan_vertices: np.ndarray
+    scan_faces: np.ndarray
+    report: ScanReport
+    alignment: object  # Similarity taking the scan into the template's frame (the embedding's scan side)
+
+    def register_points(self, template_points: np.ndarray) -> np.ndarray:
+        """Any points on the template skin surface (e.g. a subdivided template) -> the scan, (N, 3).
+
+        One forward pass, no retraining: this is how a finer tessellation is registered.
+        """
+        aligned = self.embedding.register(np.asarray(template_points, np.float32)).astype(np.float64)
+        return self.alignment.invert(aligned)
+
+    def save(self, out_dir) -> Path:
+        """Write mesh (OBJ, PLY), embedding weights, landmarks, metrics JSON and an overlay PNG.
+
+        The metrics JSON is written last and atomically: its presence marks a finished scan.
+        """
+        from sphear_core.io.mesh import save_mesh
+        from sphear_core.io.png import write_png
+
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        save_mesh(out / "registered.obj", self.vertices, self.faces)
+        save_mesh(out / "registered.ply", self.vertices, self.faces)
+        self.embedding.save(out / "embedding.npz")
+        tmp = out / f".landmarks.{os.getpid()}.npy"
+        np.save(tmp, self.scan_landmarks.astype(np.float32), allow_pickle=False)
+        os.replace(tmp, out / "landmarks.npy")
+        write_png(out / "overlay.png", overlay_image(self))
+        tmp = out / f".metrics.{os.getpid()}.json"
+        tmp.write_text(json.dumps(self.metrics, indent=1))
+        os.replace(tmp, out / "metrics.json")
+        return out
+
+
+def overlay_image(reg: Registration, size: int = 384) -> np.ndarray:
+    """The scan (grey) with the registered template wireframe (blue), front and side."""
+    from sphear_core.render import contact_sheet, downsample, look_at, render_wireframe_overlay, shade
+
+    centre = reg.vertices.mean(0)
+    ims = []
+    for yaw in (0.0, 60.0):
+        a = np.radians(yaw)
+        cam = look_at(centre + 0.7 * np.array([np.sin(a), 0.05, np.cos(a)]), centre, fov_deg=28, width=size, height=size)
+        big = cam.scaled(2)
+        img = shade(reg.scan_vertices, reg.scan_faces, big, base_color=(0.78, 0.78, 0.78))
+        # the registered skin lies on the scan, so its own visible edges are the ones to draw
+        img = render_wireframe_overlay(img, reg.vertices, reg.faces, big, color=(0.1, 0.3, 0.9), rel_tol=0.01)
+        ims.append(downsample(img, 2))
+    return contact_sheet(ims, n_cols=2)
+
+
+def scan_landmarks_auto(V, F, *, refine: bool = True, refine_steps: int = 1500, seed: int = 0,
+                        device="cpu") -> tuple[np.ndarray, dict]:
+    """The 478 FaceMesh landmarks of a scan: 16 views, detection, triangulation, surface refinement."""
+    from sphear_core.landmarks.multiview import default_views, detect_landmarks_multiview
+
+    t0 = time.time()
+    cams = default_views(V)
+    mv = detect_landmarks_multiview(V, F, cams)
+    info = {"views_detected": int(mv.detected.sum()), "views": len(cams),
+            "triangulated": int(mv.valid.sum()),
+            "triangulation_reproj_px_median": float(np.nanmedian(mv.triangulation.reproj_error_px))}
+    P = np.where(mv.valid[:, None], mv.points3d, np.nan).astype(np.float64)
+    if refine and mv.valid.sum() > 0:
+        from sphear_core.landmarks.refine import refine_on_surface
+        from sphear_core.registration import fit_single
+
+        emb = fit_single(V, F, steps=refine_steps, seed=seed, device=device)
+        rr = refine_on_surface(emb, P, mv.points2d, mv.cameras, mv.visible)
+        P = np.where(rr.valid[:, None], rr.points, P)
+        info["refined_reproj_px_median"] = float(np.nanmedian(rr.reproj_error_px))
+        info["refine_embedding_steps"] = refine_steps
+    info["seconds"] = round(time.time() - t0, 2)
+    return P, info
+
+
+def _surface_distance(A_V, A_F, points) -> np.ndarray:
+    from sphear_core.ops.proximity import SurfaceProjector
+
+    return SurfaceProjector(A_V, A_F).project(points)[3]
+
+
+def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10000, seed: int = 0,
+             device="cpu", refine_landmarks: bool = True, prior="default", progress_callback=None,
+             name: str = "scan", **train_options) -> Registration:
+    """Register the template's skin to a scan.
+
+    ``landmarks``: "auto" or a (478, 3) array in the scan's units (NaN = missing).
+    ``prior``: "default" (the committed template prior, see :mod:`.prior`), a path, or None to
+    train from random weights as in the paper. The scan is similarity-aligned to the template by
+    its landmarks before training and the result mapped back, so the scan may be in any pose.
+    """
+    from dataclasses import replace
+
+    from sphear_core.registration.baselines import landmark_procrustes
+    from sphear_core.registration.prior import (
+        WARM_W_REG_START,
+        extend_into_sockets,
+        load_prior,
+        template_surface,
+        warm_start,
+    )
+    from sphear_core.registration.train import PairTrainer, TrainConfig
+    from sphear_core.template.template import default_template
+
+    t0 = time.time()
+    tpl = template or default_template()
+    V, F, rep = prepare_scan(scan_V, scan_F, name=name)
+    if isinstance(landmarks, str):
+        if landmarks != "auto":
+            raise InputError(f"landmarks must be 'auto' or an array (478, 3), got {landmarks!r}")
+        P, lm_info = scan_landmarks_auto(V, F, refine=refine_landmarks, seed=seed, device=device)
+    else:
+        P = np.asarray(landmarks, np.float64) * rep.unit_scale
+        check_shape(P, "landmarks", (478, 3))
+        lm_info = {"source": "given"}
+    Vt, Ft, Pt, outer_ids = template_surface(tpl)
+    use = np.isfinite(P).all(1)[:468]
+    if use.sum() < MIN_LANDMARKS:
+        raise InputError(f"{name}: only {int(use.sum())} usable skin landmarks (need at least {MIN_LANDMARKS}); "
+                         "the face may be hidden, cut off or not frontal enough in the rendered views")
+    P_skin = P[:468]
+    sim = landmark_procrustes(P_skin[use], Pt[use])  # scan -> template frame
+    rng = np.random.default_rng(seed)
+    F_train = _train_faces(V, F, rng)
+    warm = load_prior(None if prior == "default" else prior, template=tpl, device=device) if prior else None
+    fields = set(TrainConfig.__dataclass_fields__)
+    unknown = sorted(set(train_options) - fields)
+    if unknown:
+        raise InputError(f"unknown training options {unknown}")
+    cfg = replace(TrainConfig(), steps=steps, seed=seed, **train_options)
+    if warm is not None and "w_reg_start" not in train_options:
+        cfg = replace(cfg, w_reg_start=WARM_W_REG_START)
+    trainer = PairTrainer(Vt, Ft, sim.apply(V), F_train, Pt[use], sim.apply(P_skin[use]), cfg, device=device)
+    if warm is not None:
+        warm_start(trainer, warm)
+    trainer.run(progress_callback)
+    emb = trainer.result()
+    emb.info["scan_to_template_similarity"] = sim.to_dict()
+    R_outer = sim.invert(emb.register(Vt[: len(outer_ids)].astype(np.float32)).astype(np.float64))
+    R = extend_into_sockets(tpl, outer_ids, R_outer)
+    skin_F = tpl.faces[tpl.skin_faces]
+    outer_F = Ft[np.all(Ft < len(outer_ids), axis=1)]
+    d_t2s = _surface_distance(V, F, R_outer)
+    d_s2t = _surface_distance(R_outer, outer_F, V[rng.choice(len(V), size=min(len(V), 20000), replace=False)])
+    metrics = {
+        "scan": name, "steps": steps, "seed": seed, "device": str(device), "warm_start": warm is not None,
+        "seconds": round(time.time() - t0, 2),
+        "landmarks": {**lm_info, "used": int(use.sum())},
+        "template_to_scan_mm": {"mean": float(d_t2s.mean() * 1e3), "median": float(np.median(d_t2s) * 1e3)},
+        "scan_to_template_mm": {"mean": float(d_s2t.mean() * 1e3), "median": float(np.median(d_s2t) * 1e3)},
+        "scan_report": {k: v for k, v in rep.__dict__.items()},
+        "template_hash": tpl.hash,
+    }
+    return Registration(R, skin_F, P, tpl.landmark_points(tpl.vertices.astype(np.float64), "478"), emb, metrics,
+                        V, F, rep, sim)
+
+
+def register_file(scan_path, out_dir, **kw) -> Registration:
+    """Load a scan (OBJ/PLY/GLB/STL), register it and save the results into ``out_dir``."""
+    from sphear_core.io.mesh import load_mesh
+
+    m = load_mesh(scan_path)
+    lm = kw.pop("landmarks", "auto")
+    if isinstance(lm, (str, Path)) and str(lm) != "auto":
+        lm = np.load(lm, allow_pickle=False)
+    reg = register(m.vertices, m.faces, landmarks=lm, name=Path(scan_path).name, **kw)
+    reg.save(out_dir)
+    return reg
+
+
+SCAN_SUFFIXES = (".obj", ".ply", ".glb", ".gltf", ".stl")
+
+
+def register_folder(in_dir, out_dir, **kw) -> list[dict]:
+    """Register every scan in ``in_dir`` into ``out_dir/<stem>/``; finished scans are skipped.
+
+    A scan is finished when its ``metrics.json`` exists (written last, atomically), so a killed
+    run restarted with the same command resumes where it stopped. Failures are recorded in
+    ``<stem>/error.json`` and the batch goes on.
+    """
+    out = Path(out_dir)
+    results = []
+    for scan in sorted(p for p in Path(in_dir).iterdir() if p.suffix.lower() in SCAN_SUFFIXES):
+        dest = out / scan.stem
+        if (dest / "metrics.json").is_file():
+            results.append({"scan": scan.name, "status": "skipped (done)"})
+            continue
+        try:
+            reg = register_file(scan, dest, **kw)
+            results.append({"scan": scan.name, "status": "ok", "seconds": reg.metrics["seconds"]})
+        except (InputError, MeshError) as exc:
+            dest.mkdir(parents=True, exist_ok=True)
+            (dest / "error.json").write_text(json.dumps({"scan": scan.name, "error": str(exc)}))
+            results.append({"scan": scan.name, "status": f"error: {exc}"})
+    return results

@@ -1,0 +1,112 @@
+"""Synthetic registration targets with known ground-truth correspondence.
+
+A target is an ICT-FaceKit head (a random identity, optionally with an expression) as a scanner
+sees it — the outer skin with the neck, eye and mouth openings closed, no sockets — re-tessellated
+isotropically to an unrelated topology. The template was built on ICT's surface, so every template skin vertex has an exact
+(ICT triangle, barycentric) address; evaluating that address on the deformed ICT mesh gives the
+ground-truth position of the vertex on the target. Variants add scanner-like noise or cut holes
+(under the chin, at the ears).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sphear_core.ops.topology import vertex_normals
+
+
+@dataclass(frozen=True)
+class Target:
+    name: str
+    vertices: np.ndarray  # (Vs, 3) scan, metres
+    faces: np.ndarray  # (Fs, 3)
+    gt_vertices: np.ndarray  # (V_template, 3) where each template vertex belongs; NaN where unknown
+    gt_valid: np.ndarray  # (V_template,) bool
+    info: dict = field(default_factory=dict)
+
+
+def ict_head(ict, identity: np.ndarray | None = None, expression: dict | None = None) -> np.ndarray:
+    """ICT vertices (V_ict, 3) for identity weights (100,) and expression weights {name: w}."""
+    V = ict.vertices.copy()
+    if identity is not None:
+        V += np.tensordot(np.asarray(identity, np.float32), ict.identity_delta, axes=1)
+    names = list(ict.expression_names)
+    for n, w in (expression or {}).items():
+        V += w * ict.expression_delta[names.index(n)]
+    return V
+
+
+def random_expression(rng: np.random.Generator, ict, k: int = 3) -> dict:
+    """A sparse random ARKit mix: k shapes with weights in [0.3, 1] (jawOpen capped at 0.5)."""
+    names = [n for n in ict.expression_names if not n.startswith("Pupil")]
+    pick = rng.choice(len(names), size=k, replace=False)
+    out = {}
+    for i in pick:
+        w = float(rng.uniform(0.3, 1.0))
+        out[names[i]] = min(w, 0.5) if names[i] == "jawOpen" else w
+    return out
+
+
+def retessellate(V: np.ndarray, F: np.ndarray, edge: float, open_V: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Isotropic remesh of (V, F) at ``edge`` metres; remeshes ``open_V`` (same faces) and maps back if given."""
+    import gpytoolbox as gp
+
+    from sphear_core.ops.proximity import SurfaceProjector
+
+    P = V if open_V is None else open_V
+    U, G = gp.remesh_botsch(np.asarray(P, np.float64), np.asarray(F, np.int32), 8, float(edge), True)
+    U = np.asarray(U)
+    G = np.asarray(G, np.int64)
+    if open_V is not None:
+        _, f, b, _ = SurfaceProjector(P, F).project(U, vertex_normals(U, G), min_cos=0.3)
+        U = np.einsum("vk,vkd->vd", b, np.asarray(V, np.float64)[F[f]])
+    return U, G
+
+
+def cut_holes(V: np.ndarray, F: np.ndarray, centres: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """Remove faces whose centroid lies within ``radius`` of any of ``centres`` (K, 3)."""
+    c = V[F].mean(1)
+    d = np.linalg.norm(c[:, None] - np.asarray(centres)[None], axis=2).min(1)
+    keep = F[d > radius]
+    used = np.unique(keep)
+    remap = -np.ones(len(V), np.int64)
+    remap[used] = np.arange(len(used))
+    return V[used], remap[keep]
+
+
+def make_target(ict, template, rng: np.random.Generator, *, name: str, expression: bool = False,
+                variant: str = "clean", edge: float = 2.0e-3, noise_m: float = 0.2e-3) -> Target:
+    """One benchmark target (see module docstring). ``variant`` is clean, noise or holes."""
+    w = rng.standard_normal(ict.identity_delta.shape[0]).astype(np.float32)
+    expr = random_expression(rng, ict) if expression else {}
+    V_ict = ict_head(ict, w, expr)
+    # scan-like: the outer skin only (a scanner sees closed eyes and lips, not the sockets),
+    # with the neck, eye and mouth openings closed
+    from sphear_core.registration.prior import close_openings
+
+    tri = ict.triangles[ict.part_triangles("face", "head_and_neck")]
+    used = np.unique(tri)
+    remap = -np.ones(len(V_ict), np.int64)
+    remap[used] = np.arange(len(used))
+    Vc, Fc = close_openings(V_ict[used].astype(np.float64), remap[tri])
+    U, G = retessellate(Vc, Fc, edge)
+    info = {"identity_weights": w.tolist(), "expression": expr, "variant": variant, "edge_m": edge}
+    if variant == "noise":
+        U = U + rng.normal(0.0, noise_m, U.shape)
+        info["noise_m"] = noise_m
+    elif variant == "holes":
+        lm = V_ict[ict.landmarks68_vertex]
+        chin_under = lm[8] + np.array([0.0, -0.012, -0.03])
+        ears = [np.array([s * 0.075, 0.03, 0.0]) for s in (-1, 1)]
+        U, G = cut_holes(U, G, np.stack([chin_under, *ears]), 0.018)
+        info["holes"] = "under the chin, both ears (18 mm radius)"
+    elif variant != "clean":
+        raise ValueError(f"unknown variant {variant!r}")
+    tri = template.arrays["ict_source_triangle"]
+    bary = template.arrays["ict_source_bary"].astype(np.float64)
+    valid = tri >= 0
+    gt = np.full((template.n_vertices, 3), np.nan)
+    gt[valid] = np.einsum("vk,vkd->vd", bary[valid], V_ict[ict.triangles[tri[valid]]])
+    return Target(name, U.astype(np.float64), G, gt, valid, info)

@@ -1,0 +1,161 @@
+"""End-to-end registration: scan checks, baselines, landmark refinement, resumable folders."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from sphear_core.errors import InputError, MeshError
+from sphear_core.registration.pipeline import prepare_scan
+
+pytestmark = pytest.mark.torch
+
+
+def _ico(n=3, r=0.1):
+    import trimesh
+
+    m = trimesh.creation.icosphere(subdivisions=n, radius=r)
+    return np.asarray(m.vertices), np.asarray(m.faces)
+
+
+def test_scan_units_are_detected_and_reported():
+    V, F = _ico(r=0.1)
+    for factor, unit in ((1000.0, "mm"), (100.0, "cm"), (10.0, "dm"), (1.0, "m")):
+        V2, F2, rep = prepare_scan(V * factor, F)
+        assert rep.unit_guess == unit and np.allclose(V2, V, atol=1e-9)
+        assert (unit == "m") == (not rep.notes)
+    with pytest.raises(MeshError, match="does not look like a head"):
+        prepare_scan(V * 1e6, F)
+
+
+def test_bad_scans_get_named_errors():
+    V, F = _ico()
+    with pytest.raises(MeshError, match="no faces"):
+        prepare_scan(V, np.zeros((0, 3), int), name="empty.ply")
+    Vn = V.copy()
+    Vn[5] = np.nan
+    with pytest.raises(MeshError, match="bad.obj: 1 vertices used by faces are NaN"):
+        prepare_scan(Vn, F, name="bad.obj")
+    with pytest.raises(MeshError, match="outside"):
+        prepare_scan(V, F + len(V))
+
+
+def test_several_components_keep_the_largest_and_say_so():
+    V, F = _ico(r=0.1)
+    v2, f2 = _ico(n=1, r=0.01)
+    Vall = np.vstack([V, v2 + 0.3])
+    Fall = np.vstack([F, f2 + len(V)])
+    V3, F3, rep = prepare_scan(Vall, Fall)
+    assert rep.components == 2 and len(V3) == len(V) and len(F3) == len(F)
+    assert "kept the largest" in rep.notes[0]
+
+
+def test_non_manifold_is_recorded_not_fatal():
+    V, F = _ico()
+    V2 = np.vstack([V, [[0.0, 0.0, 0.2]]])
+    F2 = np.vstack([F, [[F[0, 0], F[0, 1], len(V)]]])  # a third face on one edge
+    _, _, rep = prepare_scan(V2, F2)
+    assert rep.nonmanifold_edges >= 1 and any("non-manifold" in n for n in rep.notes)
+
+
+def test_too_few_landmarks_is_refused(template):
+    V = template.vertices[: template.n_skin_vertices].astype(np.float64)
+    F = template.faces[template.skin_faces]
+    P = template.landmark_points(template.vertices, "478").astype(np.float64)
+    P[50:] = np.nan
+    from sphear_core.registration.pipeline import register
+
+    with pytest.raises(InputError, match="only 50 usable skin landmarks"):
+        register(V, F, template=template, landmarks=P, steps=1)
+
+
+def test_procrustes_recovers_a_similarity():
+    from sphear_core.geometry import axis_angle_to_matrix
+    from sphear_core.registration.baselines import landmark_procrustes
+
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(30, 3))
+    R = axis_angle_to_matrix(np.array([0.2, -0.5, 0.3]))
+    B = 1.7 * A @ R.T + [0.1, 0.2, -0.3]
+    sim = landmark_procrustes(A, B)
+    assert np.allclose(sim.apply(A), B, atol=1e-9) and np.allclose(sim.invert(B), A, atol=1e-9)
+    B[:27] = np.nan  # 3 usable pairs left
+    with pytest.raises(InputError, match="at least 4"):
+        landmark_procrustes(A, B)
+
+
+def test_nricp_improves_on_procrustes_for_an_ellipsoid():
+    import trimesh
+
+    from sphear_core.registration import baselines
+
+    V, F = _ico(3, 0.1)
+    scale = np.array([1.2, 0.9, 1.05])
+    tgt = trimesh.creation.icosphere(subdivisions=4, radius=0.1)
+    Vt, Ft = np.asarray(tgt.vertices) * scale, np.asarray(tgt.faces)
+    lm = np.arange(0, len(V), 23)
+    face = np.array([np.nonzero((F == v).any(1))[0][0] for v in lm])
+    bary = (F[face] == lm[:, None]).astype(float)
+    truth = V * scale
+    P = truth[lm]
+    e_p = np.linalg.norm(baselines.procrustes_only(V, F, face, bary, P) - truth, axis=1).mean()
+    e_n = np.linalg.norm(baselines.nricp("amberg", V, F, Vt, Ft, face, bary, P) - truth, axis=1).mean()
+    assert e_n < 0.5 * e_p, (e_n, e_p)
+
+
+def test_refinement_puts_landmarks_on_the_surface_and_reduces_reprojection():
+    import torch
+
+    from sphear_core.landmarks.refine import refine_on_surface
+    from sphear_core.registration import fit_single
+    from sphear_core.render import look_at
+
+    torch.set_num_threads(2)
+    V, F = _ico(3, 0.1)
+    emb = fit_single(V, F, steps=150, seed=0)
+    rng = np.random.default_rng(1)
+    front = np.nonzero(V[:, 2] > 0.06)[0]  # seen by all five cameras
+    truth = V[rng.choice(front, 30, replace=False)]
+    cams = [look_at(0.5 * np.array([np.sin(a), 0.1, np.cos(a)]), np.zeros(3), fov_deg=30, width=256, height=256)
+            for a in np.radians([-40, -15, 0, 15, 40])]
+    obs = np.stack([c.project(truth)[0] for c in cams]) + rng.normal(0, 0.3, (5, 30, 2))
+    # a point on the sphere is seen by a camera when it faces it
+    vis = np.stack([((c.center - truth) * truth).sum(1) > 0 for c in cams])
+    start = truth + rng.normal(0, 0.004, truth.shape)  # a triangulation that sank / floated by ~4 mm
+    rr = refine_on_surface(emb, start, obs, cams, vis, iterations=150, lr=0.01)
+    assert rr.valid.all()
+    r_start = np.abs(np.linalg.norm(start, axis=1) - 0.1).mean()
+    r_ref = np.abs(np.linalg.norm(rr.points, axis=1) - 0.1).mean()
+    assert r_ref < 0.5 * r_start
+    assert np.median(rr.reproj_error_px) < np.median(rr.initial_reproj_error_px)
+    assert np.linalg.norm(rr.points - truth, axis=1).mean() < np.linalg.norm(start - truth, axis=1).mean()
+
+
+@pytest.mark.slow
+def test_register_folder_is_resumable(tmp_path, template):
+    from sphear_core.io.mesh import save_mesh
+    from sphear_core.registration.pipeline import register_folder
+
+    V = template.vertices[: template.n_skin_vertices].astype(np.float64)
+    F = template.faces[template.skin_faces]
+    P = template.landmark_points(template.vertices, "478").astype(np.float64)
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    for i, s in enumerate((1.0, 1.05)):
+        save_mesh(scans / f"head{i}.ply", V * s, F)
+    np.save(tmp_path / "lm.npy", P)
+    out = tmp_path / "out"
+    kw = dict(template=template, landmarks=str(tmp_path / "lm.npy"), steps=15, prior=None)
+    rows = register_folder(scans, out, **kw)
+    assert [r["status"] for r in rows] == ["ok", "ok"]
+    for i in range(2):
+        d = out / f"head{i}"
+        for f in ("registered.obj", "registered.ply", "embedding.npz", "landmarks.npy", "overlay.png", "metrics.json"):
+            assert (d / f).is_file(), f
+        m = json.loads((d / "metrics.json").read_text())
+        assert m["steps"] == 15 and m["template_hash"] == template.hash
+    (out / "head1" / "metrics.json").unlink()  # as if killed before finishing head1
+    rows = register_folder(scans, out, **kw)
+    assert rows[0]["status"].startswith("skipped") and rows[1]["status"] == "ok"
