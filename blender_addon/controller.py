@@ -141,20 +141,25 @@ def look_of(head) -> materials.Look:
     return materials.Look(skin_tone=tuple(pg.skin_tone), iris_color=tuple(pg.iris_color))
 
 
-def effective_codes(head, source) -> tuple[np.ndarray, np.ndarray]:
-    """(shape (S,), expression (E,)): raw latents plus attribute and preset contributions."""
+def effective_codes(head, source) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """(shape (S,), expression (E,), preset pose (J, 3) or None): latents plus attribute and preset contributions."""
     pg = head.sphear
     shape = source.shape_with_attributes(code_io.read_values(pg.shape), code_io.read_named(pg.attributes, "value"))
-    expression = code_io.read_values(pg.expression) + source.expression_from_presets(code_io.read_named(pg.presets))
-    return shape, expression
+    presets = code_io.read_named(pg.presets)
+    expression = code_io.read_values(pg.expression)
+    pose = None
+    if source.has_geometry and any(presets.values()):
+        expression = expression + source.expression_from_presets(presets)
+        pose = source.preset_pose(presets)
+    return shape, expression, pose
 
 
 # ---------------------------------------------------------------------------- applying
 def apply_rest(head) -> None:
     """Re-evaluate the rest mesh (and rest joints) from the head's codes."""
     source = source_for(head)
-    shape, expression = effective_codes(head, source)
-    rest = source.rest(shape, expression)
+    shape, expression, preset_pose = effective_codes(head, source)
+    rest = source.rest(shape, expression, preset_pose)
     head_io.set_rest_vertices(head, rest.vertices)
     arm = head.sphear.armature
     if arm is not None and source.has_geometry:
@@ -343,7 +348,7 @@ def bake_expressions(head) -> list[str]:
         raise SphearError("geometry model not installed: there are no expression presets to bake")
     if not source.preset_names:
         raise SphearError(f"the geometry model {source.path or '(default)'} has no expression presets to bake")
-    shape, _ = effective_codes(head, source)
+    shape, _, _ = effective_codes(head, source)
     names = list(source.preset_names)
     return bake_shape_keys(head, names, source.preset_offsets(shape, names))
 

@@ -131,26 +131,35 @@ class _Geometry:
         self.controls = controls
         self.shape_dim = int(model.shape_dim)
         self.expression_dim = int(model.expression_dim)
-        # ASSUMED: presets as a mapping ARKit name -> (E,) code, directions as name -> (S,),
-        # found on the model or through same-named functions of sphear_core.geometry.controls.
-        self.presets: Mapping[str, np.ndarray] = self._lookup("expression_presets")
-        self.directions: Mapping[str, np.ndarray] = self._lookup("attribute_directions")
+        # Presets: ARKit name -> (code (E,), articulation pose (J, 3)) from the model file, through
+        # sphear_core.geometry.controls; attribute directions: name -> (S,) from the same module.
+        self.presets: Mapping[str, tuple[np.ndarray, np.ndarray]] = {}
+        self.directions: Mapping[str, np.ndarray] = {}
+        if controls is not None:
+            for name in controls.expression_presets(model):
+                ctl = controls.expression_preset(model, name)
+                self.presets[name] = (np.asarray(ctl.code, np.float32), np.asarray(ctl.pose, np.float32))
+            if model.header.get("attributes", {}).get("features"):
+                self.directions = {n: controls.attribute_direction(model, n) for n in controls.ATTRIBUTES}
 
-    def _lookup(self, name: str) -> dict:
-        found = getattr(self.model, name, None)
-        if found is None and self.controls is not None and callable(getattr(self.controls, name, None)):
-            found = getattr(self.controls, name)(self.model)
-        return dict(found or {})
+    def mix(self, weights: Mapping[str, float]) -> tuple[np.ndarray, np.ndarray]:
+        """(code (E,), pose (J, 3)) of a preset mix, mixed by the model's own rule (exact for blendshape mixes)."""
+        used = {n: float(w) for n, w in weights.items() if w and n in self.presets}
+        if not used:
+            return np.zeros(self.expression_dim, np.float32), np.zeros((self.model.n_joints, 3), np.float32)
+        ctl = self.controls.mix_expressions(self.model, used)
+        return np.asarray(ctl.code, np.float32), np.asarray(ctl.pose, np.float32)
 
-    def rest(self, shape: np.ndarray, expression: np.ndarray, n_joints: int) -> RestShape:
-        params = self.module.HeadParams(shape=shape[None], expression=expression[None],
-                                        pose=np.zeros((1, n_joints, 3), np.float32),
+    def rest(self, shape: np.ndarray, expression: np.ndarray, n_joints: int, pose=None) -> RestShape:
+        """Rest vertices and joints; ``pose`` (J, 3) articulates the mesh (a preset's jaw and eyes), joints stay at rest."""
+        pose = np.zeros((n_joints, 3), np.float32) if pose is None else np.asarray(pose, np.float32)
+        params = self.module.HeadParams(shape=shape[None], expression=expression[None], pose=pose[None],
                                         translation=np.zeros((1, 3), np.float32))
-        if hasattr(self.model, "rest"):
+        if not np.any(pose):
             vertices, joints = self.model.rest(params)
         else:
             out = self.model.forward(params)
-            vertices, joints = out.vertices, out.joints
+            vertices, joints = out.vertices, out.rest_joints
         return RestShape(np.asarray(vertices[0], np.float32), np.asarray(joints[0], np.float32))
 
     def sample(self, rng: np.random.Generator) -> Codes:
@@ -200,28 +209,42 @@ class HeadSource:
         return tuple(self.geometry.directions) if self.geometry else ()
 
     # ------------------------------------------------------------------ codes -> shapes
-    def rest(self, shape=(), expression=()) -> RestShape:
-        """Rest (unposed) vertices (V, 3) and joints (J, 3) for ``shape (S,)`` and ``expression (E,)``.
+    def rest(self, shape=(), expression=(), pose=None) -> RestShape:
+        """Rest vertices (V, 3) and joints (J, 3) for ``shape (S,)`` and ``expression (E,)``.
 
-        Raises ShapeError for a wrong code length and InputError for NaN/inf.
+        ``pose`` (J, 3) axis-angle, optional: the articulation an expression preset implies (jaw,
+        eyes), applied to the mesh; the joints stay at the identity's rest. Raises ShapeError for a
+        wrong code length and InputError for NaN/inf.
         """
         s = _finite_vector(shape, "shape code", self.shape_dim)
         e = _finite_vector(expression, "expression code", self.expression_dim)
         if self.geometry is None:
             return RestShape(self.template.vertices, self.template.joint_positions)
-        return self.geometry.rest(s, e, self.template.n_joints)
+        if pose is not None:
+            pose = np.asarray(pose, np.float32)
+            if pose.shape != (self.template.n_joints, 3) or not np.all(np.isfinite(pose)):
+                raise InputError(f"preset pose must be a finite ({self.template.n_joints}, 3) array, got {pose.shape}")
+        return self.geometry.rest(s, e, self.template.n_joints, pose)
+
+    def _checked_weights(self, weights: Mapping[str, float]) -> dict:
+        for name, w in weights.items():
+            if not np.isfinite(w):
+                raise InputError(f"preset weight {name!r} is {w}")
+        return dict(weights)
 
     def expression_from_presets(self, weights: Mapping[str, float]) -> np.ndarray:
-        """Expression code (E,) mixing ARKit presets linearly in latent space."""
-        code = np.zeros(self.expression_dim, np.float32)
+        """Expression code (E,) of a mix of ARKit presets (``{name: weight}``; unknown names are ignored)."""
+        weights = self._checked_weights(weights)
         if self.geometry is None:
-            return code
-        for name, w in weights.items():
-            if w and name in self.geometry.presets:
-                if not np.isfinite(w):
-                    raise InputError(f"preset weight {name!r} is {w}")
-                code += np.float32(w) * np.asarray(self.geometry.presets[name], np.float32)
-        return code
+            return np.zeros(0, np.float32)
+        return self.geometry.mix(weights)[0]
+
+    def preset_pose(self, weights: Mapping[str, float]) -> np.ndarray | None:
+        """(J, 3) articulation of a preset mix (jawOpen turns the jaw, eyeLook* the eyes), None without G."""
+        weights = self._checked_weights(weights)
+        if self.geometry is None:
+            return None
+        return self.geometry.mix(weights)[1]
 
     def shape_with_attributes(self, shape, attributes: Mapping[str, float]) -> np.ndarray:
         """Shape code (S,) moved along the learned attribute directions by ``attributes``."""
@@ -240,7 +263,8 @@ class HeadSource:
         neutral = self.rest(shape, np.zeros(self.expression_dim, np.float32)).vertices
         out = np.empty((len(names), self.template.n_vertices, 3), np.float32)
         for k, name in enumerate(names):
-            out[k] = self.rest(shape, self.expression_from_presets({name: 1.0})).vertices - neutral
+            code, pose = self.geometry.mix({name: 1.0})
+            out[k] = self.rest(shape, code, pose).vertices - neutral
         return out
 
     def sample(self, rng: np.random.Generator) -> Codes:

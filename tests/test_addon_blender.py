@@ -375,13 +375,38 @@ def test_shape_key_baking_mechanism(scene, template):
         ctl.bake_shape_keys(head, ["x"], offsets)
 
 
+def test_embedded_geometry_model_drives_the_head(scene, template):
+    """With the committed G: 64 + 64 latent sliders, attribute sliders and ARKit presets change the mesh."""
+    adapter = ext("model_adapter")
+    if not adapter.geometry_installed():
+        pytest.skip("no embedded geometry model")
+    head = new_head(seed=2)
+    pg = head.sphear
+    assert (len(pg.shape), len(pg.expression)) == (64, 64)
+    assert "jawOpen" in pg.presets and "age" in pg.attributes and len(pg.presets) >= 52
+    before = evaluated(head)
+    assert np.abs(before - template.vertices).max() > 1e-3  # a sampled identity, not the template
+    chin = template.landmark_points(template.vertices, "68")[8]
+    near_chin = np.argsort(np.linalg.norm(template.vertices[: template.n_skin_vertices] - chin, axis=1))[:20]
+    pg.presets["jawOpen"].weight = 1.0
+    opened = evaluated(head)
+    assert (before[near_chin, 1] - opened[near_chin, 1]).mean() > 0.005  # the chin drops by > 5 mm
+    pg.presets["jawOpen"].weight = 0.0
+    assert np.abs(evaluated(head) - before).max() < 1e-5
+    pg.attributes["age"].value = -0.5  # younger: the head shrinks
+    young = evaluated(head)
+    span = lambda v: np.ptp(v[: template.n_skin_vertices], axis=0)  # noqa: E731
+    assert span(young)[1] < span(before)[1] - 0.005
+
+
 def test_geometry_model_wiring_with_a_stub_model(scene, template, monkeypatch):
     """What the add-on does once G lands, driven by a linear stand-in with G's API names."""
     from test_addon_pure import stub_source
 
     adapter = ext("model_adapter")
     src = stub_source(template)
-    src_ext = adapter.HeadSource(template, adapter._Geometry(src.geometry.model, src.geometry.module))
+    src_ext = adapter.HeadSource(template, adapter._Geometry(src.geometry.model, src.geometry.module,
+                                                              src.geometry.controls))
     monkeypatch.setattr(adapter, "get_source", lambda path="": src_ext)
     real = adapter.module_installed
     monkeypatch.setattr(adapter, "module_installed", lambda name: name == adapter.GEOMETRY_MODULE or real(name))
@@ -397,7 +422,8 @@ def test_geometry_model_wiring_with_a_stub_model(scene, template, monkeypatch):
     pg.presets["jawOpen"].weight = 0.5
     shape = codes.shape.copy()
     shape[0] += 1.0
-    want = src_ext.rest(shape, codes.expression + 0.5 * src_ext.geometry.presets["jawOpen"])
+    want = src_ext.rest(shape, codes.expression + 0.5 * src_ext.geometry.presets["jawOpen"][0],
+                        src_ext.preset_pose({"jawOpen": 0.5}))
     assert np.abs(evaluated(head) - want.vertices).max() < 1e-5
     assert np.allclose(ext("bridge.rig").rest_heads(pg.armature, template.joint_names), want.joints, atol=1e-6)
     assert bpy.ops.sphear.randomize(component="SHAPE") == {"FINISHED"}

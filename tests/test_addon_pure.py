@@ -154,22 +154,62 @@ class StubModel:
     def __init__(self, template):
         rng = np.random.default_rng(7)
         self.template = template
+        self.n_joints = template.n_joints
+        self.header = {"attributes": {"features": ["age"]}}
         self.shape_basis = rng.normal(scale=1e-3, size=(4, template.n_vertices, 3)).astype(np.float32)
         self.expr_basis = rng.normal(scale=1e-3, size=(3, template.n_vertices, 3)).astype(np.float32)
-        self.expression_presets = {"jawOpen": np.array([1, 0, 0], np.float32),
-                                   "eyeBlinkLeft": np.array([0, 1, 0], np.float32)}
-        self.attribute_directions = {"age": np.array([0, 0, 0, 1], np.float32)}
+        self.presets = {"jawOpen": np.array([1, 0, 0], np.float32), "eyeBlinkLeft": np.array([0, 1, 0], np.float32)}
+        self.preset_poses = {"jawOpen": np.zeros((template.n_joints, 3), np.float32),
+                             "eyeBlinkLeft": np.zeros((template.n_joints, 3), np.float32)}
+        self.preset_poses["jawOpen"][template.joint_names.index("jaw"), 0] = 0.2
 
-    def forward(self, p):
+    def rest(self, p):
         s, e = np.asarray(p.shape)[0], np.asarray(p.expression)[0]
         v = self.template.vertices + np.einsum("k,kvd->vd", s, self.shape_basis) \
             + np.einsum("k,kvd->vd", e, self.expr_basis)
         j = self.template.joint_positions + np.float32(1e-3) * s[0]
-        return type("Out", (), {"vertices": v[None], "joints": j[None]})
+        return v[None], j[None]
+
+    def forward(self, p):
+        """Rest shape posed with a crude rigid jaw (enough to see that the preset's pose is used)."""
+        v, j = self.rest(p)
+        v = v.copy()
+        jaw = self.template.joint_names.index("jaw")
+        v[0] += np.float32(0.01) * np.asarray(p.pose)[0, jaw, 0] * self.template.weights[:, jaw, None]
+        return type("Out", (), {"vertices": v, "joints": j, "rest_joints": j})
+
+
+class _StubControls:
+    """Stands in for ``sphear_core.geometry.controls`` (same function names and semantics, linear)."""
+
+    ATTRIBUTES = ("age",)
+
+    class Control:
+        def __init__(self, code, pose):
+            self.code, self.pose = code, pose
+
+    @staticmethod
+    def expression_presets(model):
+        return tuple(model.presets)
+
+    @staticmethod
+    def expression_preset(model, name):
+        return _StubControls.mix_expressions(model, {name: 1.0})
+
+    @staticmethod
+    def mix_expressions(model, weights):
+        code = sum(np.float32(w) * model.presets[n] for n, w in weights.items())
+        pose = sum(np.float32(w) * model.preset_poses[n] for n, w in weights.items())
+        return _StubControls.Control(np.asarray(code, np.float32), np.asarray(pose, np.float32))
+
+    @staticmethod
+    def attribute_direction(model, name):
+        return np.array([0, 0, 0, 1], np.float32)
 
 
 def stub_source(template) -> model_adapter.HeadSource:
-    return model_adapter.HeadSource(template, model_adapter._Geometry(StubModel(template), _StubGeometryModule))
+    return model_adapter.HeadSource(template, model_adapter._Geometry(StubModel(template), _StubGeometryModule,
+                                                                      _StubControls))
 
 
 def test_adapter_drives_a_geometry_model(template):
@@ -182,8 +222,13 @@ def test_adapter_drives_a_geometry_model(template):
     rest = src.rest(s, e)
     model = src.geometry.model
     assert np.allclose(rest.vertices, template.vertices + 2 * model.shape_basis[3] + 0.5 * model.expr_basis[0], atol=1e-7)
+    pose = src.preset_pose({"jawOpen": 0.5})
+    assert pose[template.joint_names.index("jaw"), 0] == pytest.approx(0.1)
+    posed = src.rest(s, e, pose)  # the preset's jaw rotation reaches the mesh, the joints stay at rest
+    assert np.abs(posed.vertices - rest.vertices).max() > 1e-4 and np.allclose(posed.joints, rest.joints)
     off = src.preset_offsets(s, ["jawOpen", "eyeBlinkLeft"])
     assert off.shape == (2, template.n_vertices, 3) and np.allclose(off[1], model.expr_basis[1], atol=1e-7)
+    assert np.abs(off[0] - model.expr_basis[0]).max() > 1e-4  # jawOpen's offsets include its jaw rotation
     codes = src.sample(np.random.default_rng(0))
     assert codes.shape.shape == (4,) and codes.expression.shape == (3,)
     with pytest.raises(InputError):

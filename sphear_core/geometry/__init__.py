@@ -1,7 +1,9 @@
-"""Geometry: rotations, linear blend skinning and surface landmarks (NumPy).
+"""Geometry: rotations, linear blend skinning, surface landmarks and the geometry model G (NumPy).
 
 The torch twins, with the same names and signatures, are in
-:mod:`sphear_core.geometry.lbs_torch`; import that module explicitly (it imports torch).
+:mod:`sphear_core.geometry.lbs_torch` and :mod:`sphear_core.geometry.model_torch`; import those
+modules explicitly (they import torch). Training lives in :mod:`sphear_core.geometry.vae` (torch,
+imported lazily), data generation in :mod:`sphear_core.geometry.data`.
 """
 
 from sphear_core.geometry.lbs import (
@@ -14,6 +16,7 @@ from sphear_core.geometry.lbs import (
     skinning,
     vertices_to_landmarks,
 )
+from sphear_core.geometry.model import HeadModel, HeadOutput, HeadParams
 from sphear_core.geometry.rotations import (
     EULER_ORDERS,
     axis_angle_to_matrix,
@@ -24,6 +27,9 @@ from sphear_core.geometry.rotations import (
 )
 
 __all__ = [
+    "HeadModel",
+    "HeadOutput",
+    "HeadParams",
     "WEIGHT_SUM_TOL",
     "LbsOutput",
     "batch_rigid_transform",
