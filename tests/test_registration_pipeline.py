@@ -159,3 +159,15 @@ def test_register_folder_is_resumable(tmp_path, template):
     (out / "head1" / "metrics.json").unlink()  # as if killed before finishing head1
     rows = register_folder(scans, out, **kw)
     assert rows[0]["status"].startswith("skipped") and rows[1]["status"] == "ok"
+
+
+def test_committed_template_prior_registers_the_template_onto_itself(template):
+    from sphear_core.registration.prior import PRIOR_FILE, load_prior, template_surface
+
+    if not PRIOR_FILE.is_file():
+        pytest.skip("no committed registration prior")
+    prior = load_prior(template=template)
+    V, _, _, ids = template_surface(template)
+    R = prior.register(V[: len(ids)].astype(np.float32))
+    e = np.linalg.norm(R - V[: len(ids)], axis=1)
+    assert np.isfinite(R).all() and e.mean() < 1e-3 and np.median(e) < 5e-4

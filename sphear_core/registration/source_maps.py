@@ -23,7 +23,6 @@ from pathlib import Path
 
 import numpy as np
 
-from sphear_core.io.modelfile import save_model_file
 from sphear_core.ops.proximity import SurfaceProjector
 from sphear_core.registration.prior import close_openings, outer_skin
 
@@ -56,7 +55,29 @@ def project_map(points: np.ndarray, normals: np.ndarray, V: np.ndarray, tris: np
     return tri_ids[f], b, d
 
 
-def build_maps(shared=None, *, steps: int = 6000, seed: int = 0, out: Path | None = None) -> dict:
+def _alignment_matrix(sim) -> np.ndarray:
+    """(4, 4) matrix of a Similarity (source/scan coordinates -> template frame)."""
+    M = np.eye(4)
+    M[:3, :3] = sim.scale * np.asarray(sim.rotation, np.float64)
+    M[:3, 3] = np.asarray(sim.translation, np.float64)
+    return M
+
+
+def _map_points(tri, bary, V, T):
+    ok = tri >= 0
+    out = np.full((len(tri), 3), np.nan)
+    out[ok] = np.einsum("vk,vkd->vd", bary[ok], V[T[tri[ok]]])
+    return out
+
+
+def build_maps(shared=None, *, steps: int = 6000, seed: int = 0, out: Path | None = None, sources=("ict", "makehuman"),
+               progress_callback=None) -> dict:
+    """Register the template to each source and write ``<source>_map.npz`` (a :class:`SourceMap` file) per source.
+
+    Template vertices without a counterpart get -1: the neck cap everywhere, the sockets on
+    MakeHuman (it has none). Returns the quality report per source (also in each file's header).
+    """
+    from sphear_core.geometry.data import SourceMap
     from sphear_core.ops.topology import vertex_normals
     from sphear_core.registration.pipeline import register
     from sphear_core.template.sources import load_ict, load_makehuman
@@ -67,55 +88,60 @@ def build_maps(shared=None, *, steps: int = 6000, seed: int = 0, out: Path | Non
     n_skin = tpl.n_skin_vertices
     skin_F = tpl.faces[tpl.skin_faces]
     outer_ids, _ = outer_skin(tpl)
-    socket = np.setdiff1d(np.arange(n_skin), outer_ids)
+    socket = tpl.part_vertices("mouth_socket", "eye_socket_left", "eye_socket_right")
+    socket = socket[socket < n_skin]
+    face_ids = tpl.part_vertices("face", "lips", "ear_left", "ear_right")
     report = {}
-    maps = {}
-    for name, (V, F) in (("ict", ict_scan(ict)), ("makehuman", mh_scan(mh))):
+    scans = {"ict": ict_scan, "makehuman": mh_scan}
+    for name in sources:
+        V, F = scans[name](ict if name == "ict" else mh)
         t0 = time.time()
-        reg = register(V, F, template=tpl, steps=steps, seed=seed, name=name)
+        reg = register(V, F, template=tpl, steps=steps, seed=seed, name=name, progress_callback=progress_callback)
         R = reg.vertices
         N = vertex_normals(R, skin_F)
-        tri = np.full(n_skin, -1, np.int64)
-        bary = np.zeros((n_skin, 3))
+        tri = np.full(tpl.n_vertices, -1, np.int64)
+        bary = np.zeros((tpl.n_vertices, 3))
         dist = np.full(n_skin, np.nan)
         if name == "ict":
-            outer_tris = ict.part_triangles("face", "head_and_neck")
-            sock_tris = ict.part_triangles("mouth_socket", "eye_socket_left", "eye_socket_right")
-            for ids, tris in ((outer_ids, outer_tris), (socket, sock_tris)):
-                t, b, d = project_map(R[ids], N[ids], ict.vertices, ict.triangles[tris], tris)
-                tri[ids], bary[ids], dist[ids] = t, b, d
-            exact_tri = tpl.arrays["ict_source_triangle"][:n_skin]
-            exact_bary = tpl.arrays["ict_source_bary"][:n_skin].astype(np.float64)
-            ok = exact_tri >= 0
-            truth = np.einsum("vk,vkd->vd", exact_bary[ok], ict.vertices[ict.triangles[exact_tri[ok]]])
-            mapped = np.einsum("vk,vkd->vd", bary[ok], ict.vertices[ict.triangles[tri[ok]]])
-            e = np.linalg.norm(mapped - truth, axis=1) * 1e3
-            face_ids = tpl.part_vertices("face", "lips", "ear_left", "ear_right")
-            face_ok = np.isin(np.nonzero(ok)[0], face_ids)
-            quality = {"vs_exact_map_mm_mean": float(e.mean()), "vs_exact_map_mm_median": float(np.median(e)),
-                       "vs_exact_map_face_mm_mean": float(e[face_ok].mean())}
+            SV, ST = ict.vertices, ict.triangles
+            groups = ((outer_ids, ict.part_triangles("face", "head_and_neck")),
+                      (socket, ict.part_triangles("mouth_socket", "eye_socket_left", "eye_socket_right")))
         else:
-            body = np.nonzero(mh.triangle_group == mh.group_names.index("body"))[0]
-            t, b, d = project_map(R[outer_ids], N[outer_ids], mh.vertices, mh.triangles[body], body)
-            tri[outer_ids], bary[outer_ids], dist[outer_ids] = t, b, d
-            quality = {}
-        quality.update({
-            "template_to_scan_mm_mean": reg.metrics["template_to_scan_mm"]["mean"],
-            "scan_to_template_mm_mean": reg.metrics["scan_to_template_mm"]["mean"],
-            "projection_mm_mean": float(np.nanmean(dist) * 1e3),
-            "landmarks_used": reg.metrics["landmarks"]["used"], "seconds": round(time.time() - t0, 1),
-            "steps": steps,
-        })
+            SV, ST = mh.vertices, mh.triangles
+            groups = ((outer_ids, np.nonzero(mh.triangle_group == mh.group_names.index("body"))[0]),)
+        for ids, tris in groups:
+            t, b, d = project_map(R[ids], N[ids], SV, ST[tris], tris)
+            tri[ids], bary[ids], dist[ids] = t, b, d
+        mapped = _map_points(tri[:n_skin], bary[:n_skin], SV, ST)
+        if name == "ict":  # the template was built on ICT's surface: its exact map is the ground truth
+            ref = SourceMap.from_template_ict(tpl)
+            ref_label = "exact map"
+        else:  # no ground truth: compare with the NR-ICP stand-in the current training data used
+            from sphear_core.geometry.makehuman import crude_template_map
+
+            ref = crude_template_map(tpl, mh)
+            ref_label = "NR-ICP stand-in map"
+        truth = _map_points(ref.triangle[:n_skin], ref.bary[:n_skin], SV, ST)
+        ok = np.isfinite(truth[:, 0]) & np.isfinite(mapped[:, 0])
+        e = np.linalg.norm(mapped[ok] - truth[ok], axis=1) * 1e3
+        face_ok = np.isin(np.nonzero(ok)[0], face_ids)
+        quality = {"compared_with": ref_label, "vs_reference_mm_mean": float(e.mean()),
+                   "vs_reference_mm_median": float(np.median(e)), "vs_reference_face_mm_mean": float(e[face_ok].mean()),
+                   "template_to_scan_mm_mean": reg.metrics["template_to_scan_mm"]["mean"],
+                   "scan_to_template_mm_mean": reg.metrics["scan_to_template_mm"]["mean"],
+                   "projection_mm_mean": float(np.nanmean(dist) * 1e3),
+                   "mapped_vertices": int((tri >= 0).sum()), "landmarks_used": reg.metrics["landmarks"]["used"],
+                   "seconds": round(time.time() - t0, 1), "steps": steps}
         report[name] = quality
-        maps[name] = (tri, bary)
         log.info("%s map: %s", name, quality)
         if out is not None:
-            save_model_file(Path(out) / f"{name}_map.npz", {"triangle": tri.astype(np.int32),
-                                                            "bary": bary.astype(np.float32)},
-                            component="source_map", dims={"vertices": n_skin}, template_hash=tpl.hash,
-                            attribution=[f"template -> {name} correspondence by SPHEAR's spherical registration"],
-                            extra={"source": name, "quality": quality})
-            reg.save(Path(out) / f"{name}_registration")
+            out = Path(out)
+            out.mkdir(parents=True, exist_ok=True)
+            smap = SourceMap(tri, bary, {"ict": "ict_facekit_light", "makehuman": "makehuman_hm08"}[name],
+                             _alignment_matrix(reg.alignment))
+            smap.save(out / f"{name}_map.npz", tpl.hash)
+            (out / f"{name}_map_quality.json").write_text(json.dumps(quality, indent=1))
+            reg.save(out / f"{name}_registration")
     return report
 
 
@@ -125,9 +151,11 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="sphear_core/assets/geometry/maps")
     ap.add_argument("--steps", type=int, default=6000)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--sources", default="ict,makehuman")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    rep = build_maps(args.shared, steps=args.steps, seed=args.seed, out=Path(args.out))
+    rep = build_maps(args.shared, steps=args.steps, seed=args.seed, out=Path(args.out),
+                     sources=tuple(x for x in args.sources.split(",") if x))
     print(json.dumps(rep, indent=1))
     return 0
 
