@@ -329,8 +329,8 @@ class HeadModel:
         return encode_code(np.concatenate([x, s], -1) if self.conditioned else x, self.expr_enc, self.expr_enc_skip)
 
     def joints(self, neutral_deformable) -> np.ndarray:
-        """Rest joints (B, J, 3) of neutral deformable vertices (B, Vd, 3)."""
-        return self.regressor(np.asarray(neutral_deformable, np.float32))
+        """Rest joints (B, J, 3) of neutral deformable vertices (B, Vd, 3) (see :meth:`_joints_and_placement`)."""
+        return self._joints_and_placement(np.asarray(neutral_deformable, np.float32))[0]
 
     # ------------------------------------------------------------------ forward
     def rest(self, params: HeadParams, *, checked: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -340,10 +340,24 @@ class HeadModel:
         deform = neutral
         if np.any(p.expression):
             deform = neutral + self.decode_expression(p.expression, p.shape)
-        joints = self.joints(neutral)
-        pl = self.placement.fit(neutral[:, : self.n_skin])
+        joints, pl = self._joints_and_placement(neutral)
         full = self.placement.assemble(deform, pl, joints).astype(np.float32, copy=False)
         return full, joints
+
+    def _joints_and_placement(self, neutral: np.ndarray):
+        """Rest joints (B, J, 3) and rigid-part placement of neutral deformable vertices (B, Vd, 3).
+
+        Skeleton, eye and lid joints come from the joint regressor; the mouth is placed on the
+        mouth socket and pushed back / shrunk where a tooth would go through the lips
+        (:meth:`RigidPlacement.fix_mouth_fast`, as the training data's placement), and the teeth and
+        tongue joints follow that placement, so the mouth parts always sit inside the mouth.
+        """
+        joints = self.regressor(np.asarray(neutral, np.float32))
+        skin = neutral[:, : self.n_skin]
+        pl = self.placement.fix_mouth_fast(skin, self.placement.fit(skin))
+        joints = joints.copy()
+        joints[:, self.placement.mouth_joints] = self.placement.mouth_joints_of(pl)
+        return joints, pl
 
     def forward(self, params: HeadParams) -> HeadOutput:
         """Decode and pose: see the module docstring. Returns a :class:`HeadOutput` of float32 arrays."""

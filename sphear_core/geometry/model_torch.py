@@ -255,6 +255,34 @@ class TorchHeadModel(torch.nn.Module):
         s = (S * D).sum(1) / (A ** 2).sum()
         return eye_scale, s, R
 
+    def _fixed_mouth(self, neutral: torch.Tensor, joints: torch.Tensor, ms: torch.Tensor, mR: torch.Tensor):
+        """Teeth/tongue joints and mouth scale after the NumPy model's mouth fix (push back / shrink).
+
+        The mouth similarity ``(s, R, t)`` is differentiable here; the fix is a piecewise
+        correction of ``s`` and ``t`` found by the NumPy twin on the detached skin and added as a
+        constant (its gradient is not propagated), so both models give the same mesh.
+        """
+        hm = self.numpy_model
+        pla = hm.placement
+        skin = neutral[:, : self.n_skin].detach().double().cpu().numpy()
+        pl0 = pla.fit(skin)
+        pl1 = pla.fix_mouth_fast(skin, pl0)
+        anc = self._b("mouth_anchor", neutral)
+        rest = self._b("rest", neutral)
+        ma = rest[anc].mean(0)
+        mb = neutral[:, anc].mean(1)
+        t = mb - ms[:, None] * torch.einsum("bij,j->bi", mR, ma)
+        like = dict(dtype=neutral.dtype, device=neutral.device)
+        ratio = torch.as_tensor(pl1.mouth_scale / pl0.mouth_scale, **like)
+        dt = torch.as_tensor(pl1.mouth_translation - pl0.mouth_translation, **like)
+        ms2 = ms * ratio
+        # shrinking about the teeth centre moves t too: t1 = c + f (t0 - c) is what NumPy did, i.e. t0 + dt
+        t2 = t + dt
+        j0 = self._b("joint_rest", neutral)[pla.mouth_joints]
+        joints = joints.clone()
+        joints[:, pla.mouth_joints] = ms2[:, None, None] * torch.einsum("bij,nj->bni", mR, j0) + t2[:, None]
+        return joints, ms2
+
     def rest_vertices(self, params: HeadParams, *, checked: bool = False):
         """(B, V, 3) unposed vertices with the expression and (B, J, 3) rest joints."""
         p = params if checked else self.check_params(params)
@@ -263,6 +291,7 @@ class TorchHeadModel(torch.nn.Module):
         deform = neutral + self.decode_expression(p.expression, s)
         joints = self.joints(neutral)
         eye_scale, ms, mR = self.placement(neutral[:, : self.n_skin])
+        joints, ms = self._fixed_mouth(neutral, joints, ms, mR)
         B = s.shape[0]
         rest = self._b("rest", s)
         full = rest.expand(B, -1, -1).clone()

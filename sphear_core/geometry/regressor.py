@@ -237,6 +237,65 @@ class RigidPlacement:
                 pl.mouth_translation[b] = centre + f * (pl.mouth_translation[b] - centre)
         return pl
 
+    def _fast_mouth_constants(self, stride: int = 6):
+        """Every ``stride``-th tooth vertex (plus each tooth part's front-most ones) and the lip/socket normal operator."""
+        if getattr(self, "_fast_mouth", None) is None:
+            t = self.rest[self.teeth]
+            pick = set(range(0, len(t), stride))
+            pick.update(np.argsort(-t[:, 2])[:64].tolist())  # the incisors' tips and faces always count
+            rows = self._lip_socket
+            inv = -np.ones(self.n_skin, np.int64)
+            inv[rows] = np.arange(len(rows))
+            fk = self._skin_faces[(inv[self._skin_faces] >= 0).any(1)]
+            r = inv[fk].reshape(-1)
+            c = np.repeat(np.arange(len(fk)), 3)
+            ok = r >= 0
+            r, c, L = r[ok], c[ok], len(rows)
+
+            def normals_of(v: np.ndarray) -> np.ndarray:  # area-weighted unit normals of the lip/socket vertices
+                fn = np.cross(v[fk[:, 1]] - v[fk[:, 0]], v[fk[:, 2]] - v[fk[:, 0]])[c]
+                vn = np.stack([np.bincount(r, weights=fn[:, d], minlength=L) for d in range(3)], 1)
+                ln = np.linalg.norm(vn, axis=1, keepdims=True)
+                return np.divide(vn, ln, out=np.zeros_like(vn), where=ln > 0)
+
+            self._fast_mouth = (np.array(sorted(pick)), normals_of)
+        return self._fast_mouth
+
+    def fix_mouth_fast(self, skin: np.ndarray, pl: Placement, *, margin: float = 0.5e-3, iterations: int = 4) -> Placement:
+        """:meth:`fix_mouth` for run time: the same push-back / shrink rule on a subset of the tooth
+        vertices (one in six plus the 64 front-most), with brute-force nearest lip/socket vertices
+        (NumPy only, no KD-tree). Returns a new Placement; the input is not changed.
+        """
+        sub, normals_of = self._fast_mouth_constants()
+        skin = np.asarray(skin, np.float64)
+        ms, mt = pl.mouth_scale.astype(np.float64).copy(), pl.mouth_translation.astype(np.float64).copy()
+        rest_t = self.rest[self.teeth][sub]
+        for b in range(len(skin)):
+            q = skin[b, self._lip_socket]
+            n = normals_of(skin[b])
+            qq = (q ** 2).sum(1)
+            for _ in range(iterations):
+                teeth = ms[b] * (rest_t @ pl.mouth_rotation[b].T) + mt[b]
+                j = np.argmin(qq[None] - 2.0 * teeth @ q.T, axis=1)
+                depth = -((teeth - q[j]) * n[j]).sum(1)
+                bad = depth > 0
+                if not bad.any():
+                    break
+                front = teeth[:, 2] > np.percentile(teeth[:, 2], 60)
+                if np.any(bad & front):
+                    mt[b, 2] -= float(depth[bad & front].max()) + margin
+                    continue
+                centre = teeth.mean(0)
+                reach = float(np.linalg.norm((teeth[bad] - centre)[:, :2], axis=1).max())
+                f = max(0.9, 1.0 - (float(depth[bad].max()) + margin) / max(reach, 1e-3))
+                ms[b] *= f
+                mt[b] = centre + f * (mt[b] - centre)
+        return Placement(pl.eye_centre, pl.eye_scale, ms, pl.mouth_rotation, mt)
+
+    def mouth_joints_of(self, pl: Placement) -> np.ndarray:
+        """(B, 5, 3) teeth and tongue joints carried by the mouth placement (the data's geometric joints)."""
+        return pl.mouth_apply(self.template.joint_positions[self.mouth_joints].astype(np.float64))
+
     # ------------------------------------------------------------------ applying
     def assemble(self, deformable: np.ndarray, pl: Placement, joints: np.ndarray) -> np.ndarray:
         """Whole-head rest vertices (B, V, 3) from deformable (B, Vd, 3), the placement and the joints (B, J, 3).
