@@ -41,7 +41,7 @@ def per_vertex(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def s2m(gt_vertices: np.ndarray, rec_vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Distances (mm) from ground-truth surface points to the reconstructed surface."""
-    from sphear_core.ops.proximity import SurfaceProjector
+    from sphear_core.ops.proximity import ExactSurfaceProjector as SurfaceProjector
 
     proj = SurfaceProjector(rec_vertices, faces)
     _, _, _, d = proj.project(gt_vertices[points])

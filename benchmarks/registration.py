@@ -26,7 +26,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from sphear_core.ops.proximity import SurfaceProjector  # noqa: E402
+from sphear_core.ops.proximity import ExactSurfaceProjector as SurfaceProjector  # noqa: E402
 from sphear_core.registration import baselines  # noqa: E402
 from sphear_core.registration.synthetic import make_target  # noqa: E402
 from sphear_core.template.sources import load_ict  # noqa: E402

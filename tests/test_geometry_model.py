@@ -351,3 +351,14 @@ print(out.vertices.shape[1])
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "19500"
+
+
+def test_predicted_attributes_stay_in_range_for_extreme_codes(model):
+    from sphear_core.geometry.controls import predict_attributes
+
+    codes = np.random.default_rng(3).standard_normal((64, model.shape_dim)).astype(np.float32) * 4.0
+    pred = predict_attributes(model, codes)
+    assert np.all((pred["age"] >= 1) & (pred["age"] <= 90))
+    for k in ("gender", "muscle", "weight", "african", "asian", "caucasian"):
+        assert np.all((pred[k] >= 0) & (pred[k] <= 1)), k
+    assert np.allclose(pred["african"] + pred["asian"] + pred["caucasian"], 1.0, atol=1e-6)

@@ -203,7 +203,8 @@ def attribute_direction(model, name: str) -> np.ndarray:
 
 
 def predict_attributes(model, shape) -> dict[str, np.ndarray]:
-    """Attributes predicted from shape codes (B, S): {name: (B,)} with age in years."""
+    """Attributes predicted from shape codes (B, S): {name: (B,)} with age in years (1-90), the other
+    macros in [0, 1] and the three ethnic proportions summing to 1 (clipped: the regression is linear)."""
     feats = _features(model)
     s = np.atleast_2d(np.asarray(shape, np.float64))
     G = np.asarray(model.arrays["attributes/predictor"], np.float64)
@@ -211,7 +212,12 @@ def predict_attributes(model, shape) -> dict[str, np.ndarray]:
         s - np.asarray(model.arrays["attributes/code_mean"], np.float64)) @ G.T
     out = {n: f[:, i] for i, n in enumerate(feats)}
     out["age"] = feature_to_age(np.clip(out["age"], 0.0, 1.0))
-    out["caucasian"] = 1.0 - out["african"] - out["asian"]
+    for k in ("gender", "muscle", "weight"):
+        out[k] = np.clip(out[k], 0.0, 1.0)
+    # proportions: clipped to [0, 1] and renormalised, so extreme codes still give a valid mix
+    mix = np.clip(np.stack([out["african"], out["asian"], 1.0 - out["african"] - out["asian"]]), 0.0, 1.0)
+    mix = mix / np.maximum(mix.sum(0, keepdims=True), 1e-9)
+    out["african"], out["asian"], out["caucasian"] = mix[0], mix[1], mix[2]
     return out
 
 

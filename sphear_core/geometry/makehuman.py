@@ -357,7 +357,7 @@ def crude_template_map(template, mh, *, iterations: int = 12, stiffness=(30.0, 1
     from scipy.sparse.linalg import factorized
 
     from sphear_core.geometry.data import SourceMap, skin_adjacency
-    from sphear_core.ops.proximity import SurfaceProjector
+    from sphear_core.ops.proximity import ExactSurfaceProjector as SurfaceProjector
     from sphear_core.ops.topology import vertex_normals
     from sphear_core.template.parts import OUTER_SKIN_PARTS
 

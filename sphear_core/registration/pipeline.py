@@ -212,7 +212,7 @@ def scan_landmarks_auto(V, F, *, refine: bool = True, refine_steps: int = 1500, 
 
 
 def _surface_distance(A_V, A_F, points) -> np.ndarray:
-    from sphear_core.ops.proximity import SurfaceProjector
+    from sphear_core.ops.proximity import ExactSurfaceProjector as SurfaceProjector
 
     return SurfaceProjector(A_V, A_F).project(points)[3]
 

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sphear_core.ops.proximity import SurfaceProjector
+from sphear_core.ops.proximity import ExactSurfaceProjector as SurfaceProjector
 from sphear_core.registration.prior import close_openings, outer_skin
 
 log = logging.getLogger(__name__)

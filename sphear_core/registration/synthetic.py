@@ -53,7 +53,7 @@ def retessellate(V: np.ndarray, F: np.ndarray, edge: float, open_V: np.ndarray |
     """Isotropic remesh of (V, F) at ``edge`` metres; remeshes ``open_V`` (same faces) and maps back if given."""
     import gpytoolbox as gp
 
-    from sphear_core.ops.proximity import SurfaceProjector
+    from sphear_core.ops.proximity import ExactSurfaceProjector as SurfaceProjector
 
     P = V if open_V is None else open_V
     U, G = gp.remesh_botsch(np.asarray(P, np.float64), np.asarray(F, np.int32), 8, float(edge), True)
