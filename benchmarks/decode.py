@@ -66,7 +66,7 @@ def main(argv=None) -> int:
         "numpy forward, B=1 (total)": _median_ms(lambda: m.forward(p1), a.repeats),
         "  shape decoder": _median_ms(lambda: m.decode_shape(chk.shape), a.repeats),
         "  expression decoder": _median_ms(lambda: m.decode_expression(chk.expression, chk.shape), a.repeats),
-        "  joint regressor": _median_ms(lambda: m.joints(neutral), a.repeats),
+        "  joints (regressor + mouth placement)": _median_ms(lambda: m.joints(neutral), a.repeats),
         "  rigid parts (fit + assemble)": _median_ms(
             lambda: m.placement.assemble(neutral, m.placement.fit(neutral[:, : m.n_skin]), joints),
             a.repeats),

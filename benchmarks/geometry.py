@@ -48,20 +48,34 @@ def s2m(gt_vertices: np.ndarray, rec_vertices: np.ndarray, faces: np.ndarray, po
     return d * 1e3
 
 
-def latent_fit(torch, module, coeffs, z0, cond=None, steps=200, lr=0.03, prior=1e-3):
-    """Optimise codes (raw latent of a coefficient-space VAE) for the squared coefficient (= vertex) error."""
+def latent_fit(torch, module, coeffs, z0, cond=None, steps=200, lr=0.01):
+    """Optimise codes (raw latent of a coefficient-space VAE) for the squared coefficient (= vertex) error.
+
+    Starts from the encoder's codes and keeps, per sample, the best code seen (Adam is not
+    monotone), so the fit is never worse than the encoder. No prior term: this measures how well
+    the decoder can represent held-out shapes.
+    """
     z = torch.tensor(z0, dtype=torch.float32, requires_grad=True)
     c = torch.as_tensor(coeffs, dtype=torch.float32)
     k = None if cond is None else torch.as_tensor(cond, dtype=torch.float32)
     opt = torch.optim.Adam([z], lr=lr)
     scale = float((c ** 2).sum(1).mean()) + 1e-12
+    best = z.detach().clone()
+    with torch.no_grad():
+        best_err = ((module.decode(z, k) - c) ** 2).sum(1)
     for _ in range(steps):
         opt.zero_grad()
-        loss = ((module.decode(z, k) - c) ** 2).sum(1).mean() / scale + prior * (z ** 2).sum(1).mean()
-        loss.backward()
+        err = ((module.decode(z, k) - c) ** 2).sum(1)
+        with torch.no_grad():
+            better = err < best_err
+            best[better], best_err[better] = z.detach()[better], err.detach()[better]
+        (err.mean() / scale).backward()
         opt.step()
     with torch.no_grad():
-        return module.decode(z, k).numpy()
+        err = ((module.decode(z, k) - c) ** 2).sum(1)
+        better = err < best_err
+        best[better] = z.detach()[better]
+        return module.decode(best, k).numpy()
 
 
 def main(argv=None) -> int:

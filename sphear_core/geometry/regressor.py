@@ -258,7 +258,11 @@ class RigidPlacement:
                 ln = np.linalg.norm(vn, axis=1, keepdims=True)
                 return np.divide(vn, ln, out=np.zeros_like(vn), where=ln > 0)
 
-            self._fast_mouth = (np.array(sorted(pick)), normals_of)
+            # only lip/socket vertices within 15 mm of a tooth on the template can be the nearest one
+            q0 = self.rest[rows]
+            d2 = ((t[::4, None, :] - q0[None]) ** 2).sum(-1).min(0)
+            near = np.nonzero(d2 < 0.015 ** 2)[0]
+            self._fast_mouth = (np.array(sorted(pick)), normals_of, near)
         return self._fast_mouth
 
     def fix_mouth_fast(self, skin: np.ndarray, pl: Placement, *, margin: float = 0.5e-3, iterations: int = 4) -> Placement:
@@ -266,17 +270,18 @@ class RigidPlacement:
         vertices (one in six plus the 64 front-most), with brute-force nearest lip/socket vertices
         (NumPy only, no KD-tree). Returns a new Placement; the input is not changed.
         """
-        sub, normals_of = self._fast_mouth_constants()
+        sub, normals_of, near = self._fast_mouth_constants()
         skin = np.asarray(skin, np.float64)
         ms, mt = pl.mouth_scale.astype(np.float64).copy(), pl.mouth_translation.astype(np.float64).copy()
         rest_t = self.rest[self.teeth][sub]
         for b in range(len(skin)):
-            q = skin[b, self._lip_socket]
-            n = normals_of(skin[b])
-            qq = (q ** 2).sum(1)
+            q = skin[b, self._lip_socket[near]]
+            n = normals_of(skin[b])[near]
+            q32 = q.astype(np.float32)
+            qq = (q32 ** 2).sum(1)
             for _ in range(iterations):
                 teeth = ms[b] * (rest_t @ pl.mouth_rotation[b].T) + mt[b]
-                j = np.argmin(qq[None] - 2.0 * teeth @ q.T, axis=1)
+                j = np.argmin(qq[None] - 2.0 * teeth.astype(np.float32) @ q32.T, axis=1)
                 depth = -((teeth - q[j]) * n[j]).sum(1)
                 bad = depth > 0
                 if not bad.any():
