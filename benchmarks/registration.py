@@ -118,29 +118,38 @@ def run_target(template, ict, idx, variant, expression, args, cache: Path) -> di
     return result
 
 
+VMAX_MM = 10.0  # colour scale of the heat-maps: blue 0 mm -> green -> red >= 10 mm
+
+
 def heatmap(template, results, method: str, path: Path):
-    """Mean per-vertex correspondence error of ``method`` over all targets, painted on the template."""
+    """Mean per-vertex correspondence error of ``method`` over all targets, painted on the template
+    (blue 0 mm, green 5 mm, red >= ``VMAX_MM``; grey where there is no ground truth)."""
     from sphear_core.io.png import write_png
     from sphear_core.render import contact_sheet, look_at, shade
 
-    errs = [np.array(r["methods"][method]["per_vertex_error_mm"]) for r in results if method in r["methods"]]
-    e = np.nanmean(np.stack(errs), axis=0)
+    errs = np.stack([np.array(r["methods"][method]["per_vertex_error_mm"], np.float64)
+                     for r in results if method in r["methods"]])
+    errs[errs < 0] = np.nan  # vertices without ground truth (sockets, neck cap, holes)
+    with np.errstate(invalid="ignore"):
+        e = np.nanmean(errs, axis=0) if np.isfinite(errs).any(0).any() else errs[0]
     n = len(e)
     F = template.faces[template.skin_faces]
     V = template.vertices[:n].astype(np.float64)
-    vmax = 2.0
-    t = np.clip(e / vmax, 0, 1)
+    vmax = VMAX_MM
+    t = np.clip(np.nan_to_num(e) / vmax, 0, 1)
     col = np.stack([np.clip(1.5 * t, 0, 1), np.clip(1.5 - np.abs(3 * t - 1.5), 0, 1), np.clip(1.5 - 1.5 * t, 0, 1)], 1)
+    col[~np.isfinite(e)] = 0.6  # grey: no ground truth
     ims = []
     for yaw in (0.0, 45.0, 90.0):
         a = np.radians(yaw)
         cam = look_at(0.7 * np.array([np.sin(a), 0.05, np.cos(a)]), np.zeros(3), fov_deg=26, width=360, height=360)
         ims.append(shade(V, F, cam, vertex_colors=col, supersample=2))
-    bar = np.ones((24, 360 * 3 + 8, 3))
-    x = np.linspace(0, 1, bar.shape[1])
-    bar[4:20] = np.stack([np.clip(1.5 * x, 0, 1), np.clip(1.5 - np.abs(3 * x - 1.5), 0, 1), np.clip(1.5 - 1.5 * x, 0, 1)], 1)
     sheet = contact_sheet(ims, n_cols=3)
-    img = np.concatenate([sheet, bar[:, : sheet.shape[1]]], 0)
+    bar = np.ones((24, sheet.shape[1], sheet.shape[2]), sheet.dtype)
+    x = np.linspace(0, 1, bar.shape[1])
+    ramp = np.stack([np.clip(1.5 * x, 0, 1), np.clip(1.5 - np.abs(3 * x - 1.5), 0, 1), np.clip(1.5 - 1.5 * x, 0, 1)], 1)
+    bar[4:20, :, :3] = (ramp * 255).astype(sheet.dtype) if sheet.dtype == np.uint8 else ramp
+    img = np.concatenate([sheet, bar], 0)
     write_png(path, img)
     return float(np.nanmean(e))
 
