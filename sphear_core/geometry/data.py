@@ -500,15 +500,6 @@ def sample_expression_weights(rng: np.random.Generator, names=EXPRESSION_SAMPLED
     return w
 
 
-def _kabsch(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    ma, mb = a.mean(0), b.mean(0)
-    U, _, Vt = np.linalg.svd((b - mb).T @ (a - ma))
-    D = np.eye(3)
-    D[2, 2] = np.sign(np.linalg.det(U @ Vt))
-    R = U @ D @ Vt
-    return R, mb - R @ ma
-
-
 class ExpressionTransfer:
     """ICT's blendshapes on any identity, disarticulated into (offsets in neutral pose, rig pose).
 
@@ -546,6 +537,7 @@ class ExpressionTransfer:
     def jaw_rotation(self, weights: np.ndarray) -> np.ndarray:
         """(B, K) weights -> (B, 3) axis-angle of the rigid motion of ICT's lower teeth."""
         from sphear_core.geometry.rotations import matrix_to_axis_angle
+        from sphear_core.template.rig import rigid_fit
 
         W = np.atleast_2d(weights)
         out = np.zeros((len(W), 3))
@@ -553,7 +545,7 @@ class ExpressionTransfer:
             if not np.any(w):
                 continue
             moved = self._teeth_rest + np.einsum("k,kvd->vd", w, self._teeth_delta)
-            R, _ = _kabsch(self._teeth_rest, moved)
+            R, _ = rigid_fit(self._teeth_rest, moved)
             out[b] = matrix_to_axis_angle(R)
         return out
 

@@ -187,45 +187,15 @@ def _closest_point_select(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.nda
     return pts, bary
 
 
-class ExactSurfaceProjector:
+class ExactSurfaceProjector(SurfaceProjector):
     """Like :class:`SurfaceProjector`, but exact without normals and faster on big meshes.
 
     Faces are indexed by samples on a barycentric grid (big faces get more), a first pass looks
     at the faces of the k nearest samples, and a ball query then finds every face that could be
     closer. Used by the registration and the geometry data (their results were produced with it);
     :class:`SurfaceProjector` stays as it was because the template build's output depends on it.
-
-    The normal filter keeps a point from jumping to a nearby, oppositely facing sheet (for
-    example from the upper lip onto the lower lip, or into the mouth socket).
+    The face index (grid samples, k-d tree) is the parent's; only :meth:`project` differs.
     """
-
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, k: int = 24):
-        from scipy.spatial import cKDTree
-
-        self.vertices = np.asarray(vertices, dtype=np.float64)
-        self.faces = np.asarray(faces, dtype=np.int64)
-        self.normals = face_normals(self.vertices, self.faces)
-        tri = self.vertices[self.faces]
-        # Index faces by sample points on a barycentric grid, fine enough that every point of a
-        # face lies within ``_reach`` of one of its samples (big faces get more samples).
-        edge = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(1)
-        target = max(float(np.median(edge)), 1e-12)
-        n_sub = np.clip(np.ceil(edge / target), 1, 64).astype(np.int64)
-        samples, owner = [tri.mean(1)], [np.arange(len(tri))]
-        for n in np.unique(n_sub[n_sub > 1]):
-            sel = np.nonzero(n_sub == n)[0]
-            i, j = np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij")
-            keep = (i + j) <= n
-            w = np.stack([i[keep], j[keep]], 1) / n
-            bary = np.column_stack([1 - w.sum(1), w])  # (S, 3)
-            pts = np.einsum("sk,fkd->fsd", bary, tri[sel])
-            samples.append(pts.reshape(-1, 3))
-            owner.append(np.repeat(sel, len(bary)))
-        self._samples = np.concatenate(samples)
-        self._owner = np.concatenate(owner)
-        self._reach = float((edge / n_sub).max())
-        self._tree = cKDTree(self._samples)
-        self.k = min(k, len(self._samples))
 
     def _closest_among(self, pts: np.ndarray, pid: np.ndarray, fid: np.ndarray):
         """Closest points of (point id, face id) pairs; returns per-pair (points, bary, squared distance)."""
