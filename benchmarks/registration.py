@@ -8,8 +8,9 @@ the same automatic landmarks (16 views, FaceMesh, triangulation, surface refinem
 
     python benchmarks/registration.py --n 5 --variants clean noise holes --steps 3000 --out benchmarks/results/registration
 
-Per-target results are cached as JSON (the benchmark resumes); the script prints a table like
-the paper's Tab. 2, writes ``registration.json`` and a per-vertex error heat-map PNG.
+Per-target results are cached as JSON (the benchmark resumes, and several processes may share
+one ``--out`` to use more cores: each claims a target with a lock file). The script prints a
+table like the paper's Tab. 2, writes ``registration.json`` and per-vertex error heat-map PNGs.
 """
 
 from __future__ import annotations
@@ -65,30 +66,77 @@ def evaluate(template, R, tgt, lm_scan_gt, P_scan) -> dict:
     }
 
 
-def gt_landmarks(template, tgt):
-    """Ground-truth 478 landmark positions on the target: the template's (face, bary) on the GT vertices."""
-    face, bary = template.landmarks478
+def gt_landmarks(template, tgt, face=None, bary=None):
+    """Ground-truth positions on the target of template landmarks (face, bary) (default: the
+    template's defined 478), through the ground-truth correspondence."""
+    if face is None:
+        face, bary = template.landmarks478
     tri = np.nan_to_num(tgt.gt_vertices)[template.faces[face]]
     return np.einsum("lk,lkd->ld", bary, tri)
 
 
-def run_target(template, ict, idx, variant, expression, args, cache: Path) -> dict:
+def _claim(lock: Path) -> bool:
+    """Claim a target for this process (several benchmark processes can share one cache); a lock
+    left by a process that no longer runs is taken over."""
+    try:
+        fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+    except FileExistsError:
+        try:
+            pid = int(lock.read_text() or 0)
+            os.kill(pid, 0)
+            return False  # another live process is on it
+        except (ValueError, ProcessLookupError, FileNotFoundError):
+            lock.unlink(missing_ok=True)
+            return _claim(lock)
+        except PermissionError:
+            return False
+    os.write(fd, str(os.getpid()).encode())
+    os.close(fd)
+    return True
+
+
+def run_target(template, ict, idx, variant, expression, args, cache: Path) -> dict | None:
+    """One target's results (cached as JSON); None when another process is computing it."""
     name = f"{variant}_{'expr' if expression else 'neutral'}_{idx:02d}"
     out = cache / f"{name}.json"
     if out.is_file():
         return json.loads(out.read_text())
+    lock = cache / f"{name}.lock"
+    if not _claim(lock):
+        print(f"  {name}: being computed by another process, skipped here", flush=True)
+        return None
+    try:
+        return _run_target(template, ict, idx, variant, expression, args, name, out)
+    finally:
+        lock.unlink(missing_ok=True)
+
+
+def _run_target(template, ict, idx, variant, expression, args, name: str, out: Path) -> dict:
     from sphear_core.registration.pipeline import register, scan_landmarks_auto
 
     seed = 1000 * (1 + ["clean", "noise", "holes"].index(variant)) + 100 * int(expression) + idx
     tgt = make_target(ict, template, np.random.default_rng(seed), name=name, expression=expression, variant=variant)
     t0 = time.time()
-    P, lm_info = scan_landmarks_auto(tgt.vertices, tgt.faces, refine=not args.no_refine,
-                                     refine_steps=args.refine_steps, seed=seed)
+    if args.landmarks == "gt":
+        # oracle: the template's defined landmarks through the ground-truth correspondence
+        face, bary = template.landmarks478
+        P, lm_info = gt_landmarks(template, tgt, face, bary), {"source": "ground truth"}
+    else:
+        P, lm_info = scan_landmarks_auto(tgt.vertices, tgt.faces, refine=args.refine,
+                                         refine_steps=args.refine_steps, seed=seed)
+        if args.template_landmarks == "facemesh":
+            from sphear_core.landmarks.template_facemesh import template_facemesh_landmarks
+
+            lm = template_facemesh_landmarks(template)
+            face, bary = lm.face, lm.bary
+        else:
+            face, bary = template.landmarks478
     t_lm = time.time() - t0
-    lm_gt = gt_landmarks(template, tgt)
+    # the ground truth of the landmarks the template side uses (defined, or as FaceMesh sees them)
+    lm_gt = gt_landmarks(template, tgt, face, bary)
     result = {"name": name, "variant": variant, "expression": expression, "info": tgt.info,
-              "landmarks": {**lm_info, "seconds": t_lm}, "methods": {}}
-    face, bary = template.landmarks478
+              "landmarks": {**lm_info, "seconds": t_lm, "template_side": args.template_landmarks
+                            if args.landmarks == "auto" else "defined"}, "methods": {}}
     tV = template.vertices.astype(np.float64)
     n_skin = int(template.faces[template.skin_faces].max()) + 1
     skin_F = template.faces[template.skin_faces]
@@ -99,7 +147,9 @@ def run_target(template, ict, idx, variant, expression, args, cache: Path) -> di
         t0 = time.time()
         if method == "sr":
             reg = register(tgt.vertices, tgt.faces, landmarks=P, steps=args.steps, seed=seed,
-                           prior=None if args.no_prior else "default")
+                           prior=None if args.no_prior else "default", w_def=args.w_def,
+                           template_landmarks="facemesh" if args.landmarks == "auto"
+                           and args.template_landmarks == "facemesh" else "defined")
             R = reg.vertices
         elif method == "procrustes":
             R = baselines.procrustes_only(tV[:n_skin], skin_F, face[:468], bary[:468], Pm[:468])
@@ -160,8 +210,14 @@ def main(argv=None) -> int:
     ap.add_argument("--variants", nargs="+", default=["clean", "noise", "holes"])
     ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     ap.add_argument("--steps", type=int, default=3000, help="spherical registration steps")
-    ap.add_argument("--refine-steps", type=int, default=1000, help="A.1 embedding steps for landmark refinement")
-    ap.add_argument("--no-refine", action="store_true")
+    ap.add_argument("--landmarks", default="auto", choices=("auto", "gt"),
+                    help="auto: 16 views + FaceMesh for every method; gt: oracle landmarks (registration alone)")
+    ap.add_argument("--refine", default="snap", choices=("snap", "embedding", "none"),
+                    help="how auto landmarks go onto the scan surface (embedding = paper eq. 7)")
+    ap.add_argument("--template-landmarks", default="facemesh", choices=("facemesh", "defined"),
+                    help="template side of the auto landmarks (facemesh: detector-consistent)")
+    ap.add_argument("--refine-steps", type=int, default=1000, help="A.1 embedding steps for --refine embedding")
+    ap.add_argument("--w-def", type=float, default=1e-4, help="SR deformation-smoothness weight (train.py; 0 = paper)")
     ap.add_argument("--no-prior", action="store_true", help="train from scratch (the paper's setting)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "registration"))
@@ -174,10 +230,15 @@ def main(argv=None) -> int:
     cache.mkdir(parents=True, exist_ok=True)
     template, ict = load_template(), load_ict()
     results = []
-    for variant in args.variants:
-        for expression in (False, True):
-            for i in range(args.n):
-                results.append(run_target(template, ict, i, variant, expression, args, cache))
+    # index-major order: a run stopped early (or several processes sharing the cache) leaves every
+    # variant with about the same number of finished targets
+    for i in range(args.n):
+        for variant in args.variants:
+            for expression in (False, True):
+                r = run_target(template, ict, i, variant, expression, args, cache)
+                if r is not None:
+                    results.append(r)
+    print(f"{len(results)} of {args.n * len(args.variants) * 2} targets finished")
     # table like Tab. 2: method x (neutral, expression), per variant
     rows = []
     print(f"\nmean per-vertex correspondence error on the face (mm, mean +- std over targets); steps={args.steps}")
@@ -211,6 +272,13 @@ def main(argv=None) -> int:
                 "s2t_mean_mm": s2t, "t2s_mean_mm": t2s, "landmark_mean_mm": lmk, "median_seconds": sec,
             }
             rows.append(summary[f"{variant}/{method}"])
+    for variant in args.variants:
+        sr, nr = summary.get(f"{variant}/sr"), summary.get(f"{variant}/nricp")
+        if sr and nr:
+            ratio = {k: sr[k] / nr[k] for k in ("neutral_mean_mm", "expression_mean_mm")}
+            summary[f"{variant}/sr_over_nricp"] = ratio
+            print(f"{variant}: SR / NR-ICP face correspondence: neutral {ratio['neutral_mean_mm']:.2f}, "
+                  f"expressions {ratio['expression_mean_mm']:.2f} (target <= 0.33)")
     if "sr" in args.methods and any("sr" in r["methods"] for r in results):
         hm = heatmap(template, results, "sr", out / "heatmap_sr.png")
         summary["heatmap_sr_mean_mm"] = hm
@@ -225,7 +293,9 @@ def main(argv=None) -> int:
                                          "groups": groups}
     print("automatic landmark error vs ground truth (mm): mean %.2f, median %.2f; by group: %s" % (
         np.nanmean(per), np.nanmedian(per), ", ".join(f"{k} {v:.2f}" for k, v in groups.items())))
-    meta = {"steps": args.steps, "refine_steps": args.refine_steps, "prior": not args.no_prior,
+    meta = {"steps": args.steps, "refine": args.refine, "landmarks": args.landmarks,
+            "template_landmarks": args.template_landmarks, "w_def": args.w_def,
+            "refine_steps": args.refine_steps, "prior": not args.no_prior,
             "threads": args.threads, "n_per_cell": args.n, "cpu_count": os.cpu_count()}
     (out / "registration.json").write_text(json.dumps({"meta": meta, "summary": summary}, indent=1, default=float))
     print(f"wrote {out / 'registration.json'}")

@@ -3,6 +3,7 @@
     sphear info                       installed model components, versions and dims
     sphear template-sheet --out F     render the template contact sheet (PNG)
     sphear template-check             validate the template (topology, UVs, rig, landmarks)
+    sphear template-landmarks         rebuild the template's FaceMesh-consistent landmarks
     sphear register --scan S --out D  register the template to a scan (or a folder of scans)
     sphear data geometry --out D      make G's training set from ICT-FaceKit and MakeHuman (resumable)
     sphear train geometry --data D --out M   train G (resumable from checkpoints)
@@ -98,6 +99,21 @@ def cmd_template_check(args) -> int:
     return 0 if rep.get("ok", False) else 1
 
 
+def cmd_template_landmarks(args) -> int:
+    from sphear_core.landmarks.template_facemesh import (
+        ASSET,
+        compute_template_facemesh_landmarks,
+        save_template_facemesh_landmarks,
+    )
+    from sphear_core.template.template import load_template
+
+    tpl = load_template(args.template)
+    lm = compute_template_facemesh_landmarks(tpl)
+    out = save_template_facemesh_landmarks(args.out or ASSET, tpl, lm)
+    print(f"wrote {out}: {int(lm.valid.sum())} of {len(lm.valid)} landmarks for template {tpl.hash[:12]}")
+    return 0
+
+
 def cmd_register(args) -> int:
     from tqdm import tqdm
 
@@ -107,7 +123,8 @@ def cmd_register(args) -> int:
     template = None if args.template in (None, "default") else load_template(args.template)
     scan = Path(args.scan)
     kw = dict(template=template, landmarks=args.landmarks, steps=args.steps, seed=args.seed, device=args.device,
-              refine_landmarks=not args.no_refine)
+              refine_landmarks="none" if args.no_refine else args.refine,
+              template_landmarks=args.template_landmarks)
     if scan.is_dir():
         n = sum(1 for p in scan.iterdir() if p.suffix.lower() in SCAN_SUFFIXES)
         print(f"registering {n} scans from {scan} into {args.out} (finished ones are skipped)")
@@ -162,6 +179,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--shared", default=None, help="../shared/data, for the 68-landmark check against ICT")
     p.add_argument("--no-landmarks", action="store_true", help="skip the FaceMesh render-and-detect check")
     p.set_defaults(func=cmd_template_check)
+    p = sub.add_parser("template-landmarks", help="(re)build the template's FaceMesh-consistent landmarks "
+                       "(the template side of automatic registration)")
+    p.add_argument("--template", default=None)
+    p.add_argument("--out", default=None, help="default: the committed asset")
+    p.set_defaults(func=cmd_template_landmarks)
     p = sub.add_parser("register", help="register the template to a scan (or a folder of scans, resumable)")
     p.add_argument("--scan", required=True, help="scan file (.obj .ply .glb .gltf .stl) or a folder of them")
     p.add_argument("--out", required=True, help="output folder")
@@ -170,7 +192,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=10000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu", help="cpu or cuda")
-    p.add_argument("--no-refine", action="store_true", help="skip the surface refinement of auto landmarks")
+    p.add_argument("--refine", default="snap", choices=("snap", "embedding", "none"),
+                   help="how auto landmarks go onto the scan: closest point (default), the paper's eq. 7 "
+                        "refinement through the scan's sphere embedding, or the plain triangulation")
+    p.add_argument("--no-refine", action="store_true", help="same as --refine none")
+    p.add_argument("--template-landmarks", default="auto", choices=("auto", "facemesh", "defined"),
+                   help="template side of the landmark loss: FaceMesh's view of the template (cancels the "
+                        "detector's offsets), the defined 478 points, or auto (facemesh for auto landmarks)")
     p.set_defaults(func=cmd_register)
     for name, target, fn, text in (("data", "geometry", "make_data_main", "make a model's training data"),
                                    ("train", "geometry", "train_geometry_main", "train a model component"),

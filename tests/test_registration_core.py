@@ -390,6 +390,40 @@ def test_training_variants_run():
     assert total == 2 and {"rec", "lmks", "reg", "w_reg"} <= set(losses)
 
 
+def _deformation_hessian_sq(emb, n=512):
+    """mean ||H_D||_F^2 of D(y) = g(y, c_s) - g(y, c_t) at n sphere points."""
+    from sphear_core.registration.embedding import per_code
+    from sphear_core.registration.siren import hessian_frobenius_sq
+
+    y = torch.randn((n, 3), generator=torch.Generator().manual_seed(9))
+    y = (y / y.norm(dim=1, keepdim=True)).expand(2, n, 3)
+    codes = torch.as_tensor(np.stack([emb.code_template, emb.code_scan]))
+    with torch.no_grad():
+        T = emb.module.decode_derivatives(y, mod=per_code(emb.module.decoder_modulation(codes)))
+    return float(hessian_frobenius_sq(T[1] - T[0]).mean())
+
+
+def test_deformation_term_smooths_the_template_to_scan_map():
+    """w_def penalises the Hessian of D(y) = g(y, c_s) - g(y, c_t): zero for equal codes, and
+    training with it ends with a smoother deformation than training without."""
+    from sphear_core.registration.train import PairTrainer, TrainConfig
+
+    data = ellipsoid_pair(n_landmarks=12)
+    cfg = TrainConfig(steps=40, n_surface=128, n_sphere=64, omega0=10.0, w_def=1.0, seed=0)
+    tr = PairTrainer(*data, cfg)
+    tr.codes = tr.codes[[0, 0]]  # same code on both sides: no deformation
+    assert tr.step(return_losses=True)["def"] == pytest.approx(0.0, abs=1e-12)
+    runs = {w: fit_pair(*data, steps=40, n_surface=128, n_sphere=64, omega0=10.0, w_def=w, seed=0) for w in (0.0, 1.0)}
+    smooth, free = _deformation_hessian_sq(runs[1.0]), _deformation_hessian_sq(runs[0.0])
+    assert smooth < 0.7 * free, (smooth, free)
+    emb = fit_pair(*data, steps=4, n_surface=32, n_sphere=8, w_def=1.0, hessian_every=2)
+    assert np.isfinite(emb.register(data[0][:5])).all()
+    with pytest.raises(InputError, match="w_def"):
+        fit_pair(*data, steps=1, w_def=-1.0)
+    with pytest.raises(InputError, match="closed"):
+        fit_pair(*data, steps=1, w_def=1.0, hessian="autograd")
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_cuda_training_runs():
     data = ellipsoid_pair()

@@ -131,6 +131,17 @@ def test_refinement_puts_landmarks_on_the_surface_and_reduces_reprojection():
     assert r_ref < 0.5 * r_start
     assert np.median(rr.reproj_error_px) < np.median(rr.initial_reproj_error_px)
     assert np.linalg.norm(rr.points - truth, axis=1).mean() < np.linalg.norm(start - truth, axis=1).mean()
+    # with the scan itself: the result lies exactly on it and no point's reprojection got worse
+    # than at its closest-point start
+    from sphear_core.landmarks.template_facemesh import snap_to_surface
+
+    rs = refine_on_surface(emb, start, obs, cams, vis, iterations=150, lr=0.01, surface=(V, F))
+    assert np.allclose(snap_to_surface(rs.points, V, F)[3], 0.0, atol=1e-9)
+    snapped = snap_to_surface(start, V, F)[0]
+    e_snap = np.array([np.sqrt(np.mean([np.sum((c.project(snapped[i:i + 1])[0][0] - obs[k, i]) ** 2)
+                                        for k, c in enumerate(cams) if vis[k, i]])) for i in range(30)])
+    assert np.all(rs.reproj_error_px <= e_snap + 1e-6)
+    assert np.linalg.norm(rs.points - truth, axis=1).mean() < np.linalg.norm(snapped - truth, axis=1).mean()
 
 
 @pytest.mark.slow
@@ -171,3 +182,71 @@ def test_committed_template_prior_registers_the_template_onto_itself(template):
     R = prior.register(V[: len(ids)].astype(np.float32))
     e = np.linalg.norm(R - V[: len(ids)], axis=1)
     assert np.isfinite(R).all() and e.mean() < 1e-3 and np.median(e) < 5e-4
+
+
+@pytest.mark.mediapipe
+def test_committed_facemesh_template_landmarks_are_reproducible_and_on_the_skin(template, tmp_path):
+    """The template side of automatic registration: FaceMesh on the template's renders, snapped.
+
+    Recomputed from scratch it equals the committed file; every point lies on the outer skin;
+    the detector's known offsets from the defined points show (brows several mm) while the
+    well-defined eye corners stay close. A file for another template is refused.
+    """
+    pytest.importorskip("mediapipe")
+    from dataclasses import replace
+
+    from sphear_core.errors import TemplateMismatchError
+    from sphear_core.landmarks.template_facemesh import (
+        ASSET,
+        compute_template_facemesh_landmarks,
+        save_template_facemesh_landmarks,
+        template_facemesh_landmarks,
+    )
+    from sphear_core.template.parts import OUTER_SKIN_PARTS
+
+    committed = template_facemesh_landmarks(template)
+    fresh = compute_template_facemesh_landmarks(template)
+    assert ASSET.is_file() and committed.valid.sum() >= 460
+    assert np.array_equal(committed.face, fresh.face) and np.allclose(committed.bary, fresh.bary, atol=1e-9)
+    assert np.isin(committed.face[committed.valid], template.part_faces(*OUTER_SKIN_PARTS)).all()
+    assert (committed.bary[committed.valid] >= -1e-9).all() and np.allclose(committed.bary.sum(1), 1.0)
+    P = committed.points(template.vertices, template.faces)
+    D = template.landmark_points(template.vertices.astype(np.float64), "478")
+    d = np.linalg.norm(P - D, axis=1) * 1e3
+    groups = template.landmark_groups
+    assert np.nanmean(d[groups["left_eyebrow"]]) > 3.0
+    assert np.nanmedian(d[[33, 133, 362, 263]]) < 3.0  # eye corners
+    other = replace(template, hash="0" * 64)
+    path = save_template_facemesh_landmarks(tmp_path / "lm.npz", template, committed)
+    with pytest.raises(TemplateMismatchError, match="made for template"):
+        template_facemesh_landmarks(other, path)
+
+
+def test_snap_to_surface_lands_on_the_mesh_and_keeps_missing_rows():
+    from sphear_core.landmarks.template_facemesh import snap_to_surface
+
+    V, F = _ico(n=3, r=0.1)
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(20, 3))
+    P = d / np.linalg.norm(d, axis=1, keepdims=True) * rng.uniform(0.07, 0.13, (20, 1))
+    P[4] = np.nan
+    S, f, b, dist = snap_to_surface(P, V, F)
+    ok = np.arange(20) != 4
+    assert np.isnan(S[4]).all() and f[4] == -1 and np.isnan(dist[4])
+    r = np.linalg.norm(S[ok], axis=1)
+    assert np.all(np.abs(r - 0.1) < 2e-3)  # on the icosphere (chords sit slightly inside r)
+    assert np.allclose(np.einsum("lk,lkd->ld", b[ok], V[F[f[ok]]]), S[ok], atol=1e-12)
+    assert np.allclose(dist[ok], np.linalg.norm(S[ok] - P[ok], axis=1), atol=1e-12)
+
+
+def test_bad_landmark_options_are_refused(template):
+    from sphear_core.registration.pipeline import register
+
+    V, F = _ico()
+    with pytest.raises(InputError, match="template_landmarks"):
+        register(V, F, template=template, landmarks=np.zeros((478, 3)), template_landmarks="mine", steps=1)
+    from sphear_core.registration.pipeline import _refine_mode
+
+    assert _refine_mode(True) == "embedding" and _refine_mode(False) == "none" and _refine_mode("snap") == "snap"
+    with pytest.raises(InputError, match="refine"):
+        _refine_mode("closest")

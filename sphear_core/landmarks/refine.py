@@ -7,8 +7,9 @@ of g(Q) match the detections in every view that sees the point:
 
     argmin_Q  sum_c  v_c * rho(|| Pi_c(g(Q)) - p_c ||)
 
-with a robust rho (soft-L1). Starting point: Q0 = f(P0) from the classical triangulation.
-The result g(Q) lies on the learned surface by construction.
+with a robust rho (soft-L1). Starting point: Q0 = f(P0) from the classical triangulation (or
+from its closest scan points, when the scan is given). The result g(Q) lies on the learned
+surface by construction, and on the scan itself when it is given.
 """
 
 from __future__ import annotations
@@ -35,8 +36,13 @@ class RefinedLandmarks:
 
 def refine_on_surface(embedding, points3d: np.ndarray, points2d: np.ndarray, cameras: Sequence,
                       visible: np.ndarray, *, iterations: int = 200, lr: float = 0.01,
-                      f_scale_px: float = 2.0) -> RefinedLandmarks:
+                      f_scale_px: float = 2.0, surface=None) -> RefinedLandmarks:
     """Refine triangulated landmarks on the surface of a trained :class:`SurfaceEmbedding`.
+
+    ``surface=(V, F)``, the scan itself, makes the refinement exact where the learned surface is
+    only approximate: the solve starts from the closest scan points to the triangulation, its
+    result is put back onto the scan, and a landmark whose reprojection error did not drop keeps
+    its starting point. The step size decays (cosine) so Adam ends at rest.
 
     Args:
         embedding: the scan's single-surface embedding (``encode``/``decode`` accept torch tensors).
@@ -78,9 +84,15 @@ def refine_on_surface(embedding, points3d: np.ndarray, points2d: np.ndarray, cam
         _, r = cost_terms(X)
         return torch.sqrt((w * r ** 2).sum(0) / w.sum(0).clamp_min(1))
 
-    q0 = embedding.encode(P0[idx].astype(np.float32))
+    start = P0[idx]
+    if surface is not None:
+        from sphear_core.landmarks.template_facemesh import snap_to_surface
+
+        start = snap_to_surface(start, *surface)[0]
+    q0 = embedding.encode(start.astype(np.float32))
     q = torch.tensor(q0, dtype=torch.float64, requires_grad=True)
     opt = torch.optim.Adam([q], lr=lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(iterations, 1))
 
     def surface_points(qq):
         y = qq / qq.norm(dim=-1, keepdim=True)
@@ -94,10 +106,19 @@ def refine_on_surface(embedding, points3d: np.ndarray, points2d: np.ndarray, cam
         loss = (w * cost).sum() / w.sum()
         loss.backward()
         opt.step()
+        sched.step()
     with torch.no_grad():
-        X = surface_points(q)
-        e1 = rms(X).numpy()
-        X = X.numpy()
+        X = surface_points(q).numpy()
+    if surface is not None:
+        X = snap_to_surface(X, *surface)[0]
+        with torch.no_grad():
+            e_start = rms(torch.tensor(start)).numpy()
+            e1 = rms(torch.tensor(X)).numpy()
+        worse = ~(e1 < e_start)
+        X[worse], e1[worse] = start[worse], e_start[worse]
+    else:
+        with torch.no_grad():
+            e1 = rms(torch.tensor(X)).numpy()
     out = np.full((L, 3), np.nan)
     out[idx] = X
     err = np.full(L, np.nan)

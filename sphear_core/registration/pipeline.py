@@ -29,6 +29,12 @@ log = logging.getLogger(__name__)
 MIN_LANDMARKS = 100  # of the 468 skin landmarks
 MAX_TRAIN_FACES = 2_000_000  # larger scans are subsampled to a point set for training
 HEAD_SIZE_M = (0.12, 0.8)  # plausible bounding-box diagonal of a head scan in metres
+# Weight of the deformation-smoothness term (train.py, not in the paper; w_def=0 is the paper's
+# loss). On a clean ICT benchmark target, 2000 warm steps: with ground-truth landmarks the
+# correspondence error went 1.28 -> 1.24 mm (face) and 2.79 -> 2.23 mm (outer skin); with
+# automatic landmarks 4.39 -> 4.03 and 5.18 -> 4.42 mm; scan-to-template 0.52 -> 0.63 mm.
+# 1e-3 and 1e-2 cost too much surface fit (t2s 0.51 / 0.79 mm).
+W_DEF = 1e-4
 
 
 @dataclass(frozen=True)
@@ -186,24 +192,54 @@ def overlay_image(reg: Registration, size: int = 384) -> np.ndarray:
     return contact_sheet(ims, n_cols=2)
 
 
-def scan_landmarks_auto(V, F, *, refine: bool = True, refine_steps: int = 1500, seed: int = 0,
+REFINE_MODES = ("snap", "embedding", "none")
+
+
+def _refine_mode(refine) -> str:
+    if refine is True:
+        return "embedding"
+    if refine is False or refine is None:
+        return "none"
+    if refine not in REFINE_MODES:
+        raise InputError(f"refine must be one of {REFINE_MODES} (or True/False), got {refine!r}")
+    return refine
+
+
+def scan_landmarks_auto(V, F, *, refine="snap", refine_steps: int = 1500, seed: int = 0,
                         device="cpu") -> tuple[np.ndarray, dict]:
-    """The 478 FaceMesh landmarks of a scan: 16 views, detection, triangulation, surface refinement."""
+    """The 478 FaceMesh landmarks of a scan: 16 views, detection, triangulation, then onto the surface.
+
+    ``refine``: "snap" (default) moves each triangulated point to the closest scan point;
+    "embedding" (or True) is the paper's eq. 7 refinement through the scan's own sphere embedding
+    (an A.1 fit of ``refine_steps`` steps, then a reprojection solve on the learned surface);
+    "none" (or False) keeps the triangulation. The refinement starts from the snapped points, ends
+    on the scan and keeps a point's start when it does not lower that point's reprojection error.
+    On the clean neutral ICT benchmark target, mean error against the ground truth of the
+    detector-consistent template landmarks: triangulation 3.97 mm, snap 3.32 mm, eq. 7 3.25 mm
+    (3.52 mm without the final step onto the scan) for 150 s more (the A.1 fit, 1500 steps, one
+    core), hence "snap" by default.
+    """
     from sphear_core.landmarks.multiview import default_views, detect_landmarks_multiview
 
+    mode = _refine_mode(refine)
     t0 = time.time()
     cams = default_views(V)
     mv = detect_landmarks_multiview(V, F, cams)
     info = {"views_detected": int(mv.detected.sum()), "views": len(cams),
-            "triangulated": int(mv.valid.sum()),
+            "triangulated": int(mv.valid.sum()), "refine": mode,
             "triangulation_reproj_px_median": float(np.nanmedian(mv.triangulation.reproj_error_px))}
     P = np.where(mv.valid[:, None], mv.points3d, np.nan).astype(np.float64)
-    if refine and mv.valid.sum() > 0:
+    if mode == "snap" and mv.valid.sum() > 0:
+        from sphear_core.landmarks.template_facemesh import snap_to_surface
+
+        P, _, _, dist = snap_to_surface(P, V, F)
+        info["snap_distance_mm_median"] = float(np.nanmedian(dist) * 1e3)
+    elif mode == "embedding" and mv.valid.sum() > 0:
         from sphear_core.landmarks.refine import refine_on_surface
         from sphear_core.registration import fit_single
 
         emb = fit_single(V, F, steps=refine_steps, seed=seed, device=device)
-        rr = refine_on_surface(emb, P, mv.points2d, mv.cameras, mv.visible)
+        rr = refine_on_surface(emb, P, mv.points2d, mv.cameras, mv.visible, surface=(V, F))
         P = np.where(rr.valid[:, None], rr.points, P)
         info["refined_reproj_px_median"] = float(np.nanmedian(rr.reproj_error_px))
         info["refine_embedding_steps"] = refine_steps
@@ -217,12 +253,20 @@ def _surface_distance(A_V, A_F, points) -> np.ndarray:
     return SurfaceProjector(A_V, A_F).project(points)[3]
 
 
+TEMPLATE_LANDMARKS = ("auto", "defined", "facemesh")
+
+
 def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10000, seed: int = 0,
-             device="cpu", refine_landmarks: bool = True, prior="default", progress_callback=None,
-             name: str = "scan", **train_options) -> Registration:
+             device="cpu", refine_landmarks="snap", template_landmarks="auto", prior="default",
+             progress_callback=None, name: str = "scan", **train_options) -> Registration:
     """Register the template's skin to a scan.
 
     ``landmarks``: "auto" or a (478, 3) array in the scan's units (NaN = missing).
+    ``refine_landmarks``: how auto landmarks are put on the surface (see :func:`scan_landmarks_auto`).
+    ``template_landmarks``: the template side of L_lmks. "defined" is the template's own 478
+    points; "facemesh" the same points as FaceMesh finds them on the template
+    (:mod:`sphear_core.landmarks.template_facemesh`), so a detector's systematic offsets cancel;
+    "auto" (default) picks "facemesh" for auto landmarks and "defined" for given ones.
     ``prior``: "default" (the committed template prior, see :mod:`.prior`), a path, or None to
     train from random weights as in the paper. The scan is similarity-aligned to the template by
     its landmarks before training and the result mapped back, so the scan may be in any pose.
@@ -241,6 +285,8 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
     from sphear_core.template.template import default_template
 
     t0 = time.time()
+    if template_landmarks not in TEMPLATE_LANDMARKS:
+        raise InputError(f"template_landmarks must be one of {TEMPLATE_LANDMARKS}, got {template_landmarks!r}")
     tpl = template or default_template()
     V, F, rep = prepare_scan(scan_V, scan_F, name=name)
     if isinstance(landmarks, str):
@@ -252,7 +298,16 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
         check_shape(P, "landmarks", (478, 3))
         lm_info = {"source": "given"}
     Vt, Ft, Pt, outer_ids = template_surface(tpl)
-    use = np.isfinite(P).all(1)[:468]
+    if template_landmarks == "auto":
+        template_landmarks = "facemesh" if isinstance(landmarks, str) else "defined"
+    Pt_all = tpl.landmark_points(tpl.vertices.astype(np.float64), "478")
+    if template_landmarks == "facemesh":
+        from sphear_core.landmarks.template_facemesh import template_facemesh_landmarks
+
+        Pt_all = template_facemesh_landmarks(tpl).points(tpl.vertices, tpl.faces)
+        Pt = Pt_all[:468]
+    lm_info["template_landmarks"] = template_landmarks
+    use = np.isfinite(P).all(1)[:468] & np.isfinite(Pt).all(1)
     if use.sum() < MIN_LANDMARKS:
         raise InputError(f"{name}: only {int(use.sum())} usable skin landmarks (need at least {MIN_LANDMARKS}); "
                          "the face may be hidden, cut off or not frontal enough in the rendered views")
@@ -268,6 +323,8 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
     cfg = replace(TrainConfig(), steps=steps, seed=seed, **train_options)
     if warm is not None and "w_reg_start" not in train_options:
         cfg = replace(cfg, w_reg_start=WARM_W_REG_START)
+    if "w_def" not in train_options:
+        cfg = replace(cfg, w_def=W_DEF)
     trainer = PairTrainer(Vt, Ft, sim.apply(V), F_train, Pt[use], sim.apply(P_skin[use]), cfg, device=device)
     if warm is not None:
         warm_start(trainer, warm)
@@ -289,8 +346,7 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
         "scan_report": {k: v for k, v in rep.__dict__.items()},
         "template_hash": tpl.hash,
     }
-    return Registration(R, skin_F, P, tpl.landmark_points(tpl.vertices.astype(np.float64), "478"), emb, metrics,
-                        V, F, rep, sim)
+    return Registration(R, skin_F, P, Pt_all, emb, metrics, V, F, rep, sim)
 
 
 def register_file(scan_path, out_dir, **kw) -> Registration:

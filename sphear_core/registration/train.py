@@ -6,7 +6,16 @@ Per step of :class:`PairTrainer` (all in unit coordinates, see ``embedding.Norma
     L_rec     = mean ||X - g(f(X, c), c)|| over both surfaces  (each decoded with its own code)
     L_lmks    = mean ||f(P_t, c_t) - f(P_s, c_s)||
     L_reg     = mean ||H_g(Y, c)||_F^2 over n_sphere fresh sphere samples Y per code
-    loss      = L_rec + w_lmks * L_lmks + w_reg(step) * L_reg
+    loss      = L_rec + w_lmks * L_lmks + w_reg(step) * L_reg  [+ w_def * L_def]
+
+    L_def     = mean ||H_D(Y)||_F^2 with D(y) = g(y, c_s) - g(y, c_t)   (optional, w_def > 0)
+
+L_def is not in the paper. L_reg keeps each surface's parametrisation smooth but says nothing
+about how the two relate, so between landmarks the scan's parametrisation may slide along the
+surface (the forehead, scalp and neck, where FaceMesh has no points). L_def asks the
+template-to-scan displacement field itself to bend little, a thin-plate-like prior that
+interpolates the landmarks' displacements; both codes are evaluated at the same sphere samples.
+w_def = 0 (the TrainConfig default) is the paper's loss; ``pipeline.register`` uses 1e-4.
 
 The paper writes the template reconstruction as g(f(X_t, c_t), c_s). Decoding template points
 with the scan code and asking them to land back on the template contradicts the scan term (the
@@ -49,7 +58,7 @@ from sphear_core.registration.embedding import (
 )
 from sphear_core.registration.losses import lmks_loss, lr_schedule, rec_loss, reg_loss, w_reg_schedule
 from sphear_core.registration.sampling import TorchSurfaceSampler, check_mesh, sample_sphere_torch
-from sphear_core.registration.siren import Modulation
+from sphear_core.registration.siren import Modulation, hessian_frobenius_sq
 
 log = logging.getLogger(__name__)
 
@@ -75,6 +84,7 @@ class TrainConfig:
     hessian: str = "closed"
     hessian_every: int = 1
     w_reg_min: float = 0.0
+    w_def: float = 0.0
     arch: str = "siren"
     modulation: str = "hidden"
     omega0: float = 30.0
@@ -95,6 +105,10 @@ class TrainConfig:
             raise InputError(f"hessian must be one of {HESSIAN_MODES}, got {self.hessian!r}")
         if self.w_lmks < 0:
             raise InputError(f"w_lmks must be >= 0, got {self.w_lmks}")
+        if self.w_def < 0:
+            raise InputError(f"w_def must be >= 0, got {self.w_def}")
+        if self.w_def > 0 and self.hessian != "closed":
+            raise InputError("w_def needs hessian='closed' (the deformation term uses the closed-form Hessians)")
         return self
 
 
@@ -239,16 +253,29 @@ class PairTrainer(_Trainer):
         l_lmks = lmks_loss(q[0], q[1])
         w_reg = w_reg_schedule(k, cfg.steps, cfg.w_reg_start, cfg.w_reg_end)
         loss = l_rec + cfg.w_lmks * l_lmks
-        Y = sample_sphere_torch(2 * cfg.n_sphere, self.gen, device=self.device).reshape(2, cfg.n_sphere, 3)
-        l_reg = self._reg(Y, self.codes, k)
-        if l_reg is not None:
-            loss = loss + w_reg * l_reg
+        l_def = None
+        if cfg.w_def > 0 and k % cfg.hessian_every:
+            l_reg = None  # both Hessian terms skipped on this step (and scaled up on the others)
+        elif cfg.w_def > 0:
+            # both codes at the same sphere points: L_reg per code, and the deformation term on the
+            # difference of their Hessians, i.e. the Hessian of D(y) = g(y, c_s) - g(y, c_t)
+            Y = sample_sphere_torch(cfg.n_sphere, self.gen, device=self.device).expand(2, cfg.n_sphere, 3)
+            T = self.module.decode_derivatives(Y, mod=per_code(self.module.decoder_modulation(self.codes)))
+            l_reg = reg_loss(hessian_frobenius_sq(T)) * cfg.hessian_every
+            l_def = reg_loss(hessian_frobenius_sq(T[1] - T[0])) * cfg.hessian_every
+            loss = loss + w_reg * l_reg + cfg.w_def * l_def
+        else:
+            Y = sample_sphere_torch(2 * cfg.n_sphere, self.gen, device=self.device).reshape(2, cfg.n_sphere, 3)
+            l_reg = self._reg(Y, self.codes, k)
+            if l_reg is not None:
+                loss = loss + w_reg * l_reg
         self._finish(loss, k)
         self.step_index += 1
         if not return_losses:
             return None
         return {"loss": float(loss.detach()), "rec": float(l_rec.detach()), "lmks": float(l_lmks.detach()),
-                "reg": float(l_reg.detach()) / cfg.hessian_every if l_reg is not None else float("nan"), "w_reg": w_reg}
+                "reg": float(l_reg.detach()) / cfg.hessian_every if l_reg is not None else float("nan"),
+                "w_reg": w_reg, "def": float(l_def.detach()) / cfg.hessian_every if l_def is not None else float("nan")}
 
     def result(self) -> PairEmbedding:
         self.module.eval()
