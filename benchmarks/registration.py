@@ -20,6 +20,7 @@ import json
 import os
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -101,6 +102,8 @@ def run_target(template, ict, idx, variant, expression, args, cache: Path) -> di
     out = cache / f"{name}.json"
     if out.is_file():
         return json.loads(out.read_text())
+    if args.collect_only:
+        return None
     lock = cache / f"{name}.lock"
     if not _claim(lock):
         print(f"  {name}: being computed by another process, skipped here", flush=True)
@@ -128,7 +131,10 @@ def _run_target(template, ict, idx, variant, expression, args, name: str, out: P
             from sphear_core.landmarks.template_facemesh import template_facemesh_landmarks
 
             lm = template_facemesh_landmarks(template)
+            if not args.all_template_landmarks:
+                lm = lm.reliable(template)  # as register() does
             face, bary = lm.face, lm.bary
+            P = np.where(lm.valid[:, None], P, np.nan)  # the same landmarks for every method
         else:
             face, bary = template.landmarks478
     t_lm = time.time() - t0
@@ -150,6 +156,9 @@ def _run_target(template, ict, idx, variant, expression, args, name: str, out: P
                            prior=None if args.no_prior else "default", w_def=args.w_def,
                            template_landmarks="facemesh" if args.landmarks == "auto"
                            and args.template_landmarks == "facemesh" else "defined")
+            if args.all_template_landmarks:
+                raise SystemExit("--all-template-landmarks applies to the baselines only: register() always "
+                                 "leaves out the unreliable template points; use --methods without sr")
             R = reg.vertices
         elif method == "procrustes":
             R = baselines.procrustes_only(tV[:n_skin], skin_F, face[:468], bary[:468], Pm[:468])
@@ -180,8 +189,9 @@ def heatmap(template, results, method: str, path: Path):
     errs = np.stack([np.array(r["methods"][method]["per_vertex_error_mm"], np.float64)
                      for r in results if method in r["methods"]])
     errs[errs < 0] = np.nan  # vertices without ground truth (sockets, neck cap, holes)
-    with np.errstate(invalid="ignore"):
-        e = np.nanmean(errs, axis=0) if np.isfinite(errs).any(0).any() else errs[0]
+    with warnings.catch_warnings():  # vertices without ground truth in every target: NaN, no warning
+        warnings.simplefilter("ignore", RuntimeWarning)
+        e = np.nanmean(errs, axis=0)
     n = len(e)
     F = template.faces[template.skin_faces]
     V = template.vertices[:n].astype(np.float64)
@@ -216,10 +226,14 @@ def main(argv=None) -> int:
                     help="how auto landmarks go onto the scan surface (embedding = paper eq. 7)")
     ap.add_argument("--template-landmarks", default="facemesh", choices=("facemesh", "defined"),
                     help="template side of the auto landmarks (facemesh: detector-consistent)")
+    ap.add_argument("--all-template-landmarks", action="store_true",
+                    help="keep the FaceMesh template points that are > 10 mm from their definition")
     ap.add_argument("--refine-steps", type=int, default=1000, help="A.1 embedding steps for --refine embedding")
     ap.add_argument("--w-def", type=float, default=1e-4, help="SR deformation-smoothness weight (train.py; 0 = paper)")
     ap.add_argument("--no-prior", action="store_true", help="train from scratch (the paper's setting)")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--collect-only", action="store_true",
+                    help="compute nothing: table, JSON and heat-maps from the targets already finished")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "registration"))
     args = ap.parse_args(argv)
     import torch
@@ -295,6 +309,7 @@ def main(argv=None) -> int:
         np.nanmean(per), np.nanmedian(per), ", ".join(f"{k} {v:.2f}" for k, v in groups.items())))
     meta = {"steps": args.steps, "refine": args.refine, "landmarks": args.landmarks,
             "template_landmarks": args.template_landmarks, "w_def": args.w_def,
+            "template_landmark_max_offset_mm": None if args.all_template_landmarks else 10.0,
             "refine_steps": args.refine_steps, "prior": not args.no_prior,
             "threads": args.threads, "n_per_cell": args.n, "cpu_count": os.cpu_count()}
     (out / "registration.json").write_text(json.dumps({"meta": meta, "summary": summary}, indent=1, default=float))

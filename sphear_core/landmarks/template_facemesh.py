@@ -30,6 +30,11 @@ log = logging.getLogger(__name__)
 
 ASSET = Path(__file__).resolve().parents[1] / "assets" / "registration" / "template_facemesh_landmarks.npz"
 COMPONENT = "template_facemesh_landmarks"
+# A FaceMesh point this far from the template's own definition of it is not anchored to a surface
+# feature on these renders (41 of 468 points: 15 of the face oval, mostly on the left temple where
+# the template's detection is 11-20 mm off, plus cheek and forehead points). On the benchmark
+# scans the same points were the worst detected (12-13 mm), so registration leaves them out.
+RELIABLE_OFFSET_M = 0.010
 
 
 @dataclass(frozen=True)
@@ -39,6 +44,15 @@ class SurfaceLandmarks:
     face: np.ndarray
     bary: np.ndarray
     valid: np.ndarray
+
+    def reliable(self, template, max_offset_m: float = RELIABLE_OFFSET_M) -> "SurfaceLandmarks":
+        """The same landmarks with ``valid`` False where a point lies more than ``max_offset_m``
+        from the template's defined landmark of the same index."""
+        P = self.points(template.vertices, template.faces)
+        D = template.landmark_points(np.asarray(template.vertices, np.float64), "478")
+        with np.errstate(invalid="ignore"):
+            near = np.linalg.norm(P - D, axis=1) <= max_offset_m
+        return SurfaceLandmarks(self.face, self.bary, self.valid & near)
 
     def points(self, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
         """(L, 3) positions on ``vertices`` (the template's or a registered copy), NaN where not valid."""

@@ -304,7 +304,7 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
     if template_landmarks == "facemesh":
         from sphear_core.landmarks.template_facemesh import template_facemesh_landmarks
 
-        Pt_all = template_facemesh_landmarks(tpl).points(tpl.vertices, tpl.faces)
+        Pt_all = template_facemesh_landmarks(tpl).reliable(tpl).points(tpl.vertices, tpl.faces)
         Pt = Pt_all[:468]
     lm_info["template_landmarks"] = template_landmarks
     use = np.isfinite(P).all(1)[:468] & np.isfinite(Pt).all(1)
