@@ -253,6 +253,8 @@ def main(argv=None) -> int:
                 if r is not None:
                     results.append(r)
     print(f"{len(results)} of {args.n * len(args.variants) * 2} targets finished")
+    if not results:
+        return 1
     # table like Tab. 2: method x (neutral, expression), per variant
     rows = []
     print(f"\nmean per-vertex correspondence error on the face (mm, mean +- std over targets); steps={args.steps}")
