@@ -6,7 +6,8 @@ re-tessellated at 2 mm to an unrelated topology, in three variants: clean, scann
 template skin vertex is known exactly (the template was built on ICT's surface). All methods get
 the same automatic landmarks (16 views, FaceMesh, triangulation, surface refinement).
 
-    python benchmarks/registration.py --n 5 --variants clean noise holes --steps 3000 --out benchmarks/results/registration
+    python benchmarks/registration.py --n 2 --variants clean noise holes --steps 2000 --threads 1 --out DIR &
+    python benchmarks/registration.py --n 2 --variants clean noise holes --steps 2000 --threads 1 --out DIR
 
 Per-target results are cached as JSON (the benchmark resumes, and several processes may share
 one ``--out`` to use more cores: each claims a target with a lock file). The script prints a
@@ -156,9 +157,6 @@ def _run_target(template, ict, idx, variant, expression, args, name: str, out: P
                            prior=None if args.no_prior else "default", w_def=args.w_def,
                            template_landmarks="facemesh" if args.landmarks == "auto"
                            and args.template_landmarks == "facemesh" else "defined")
-            if args.all_template_landmarks:
-                raise SystemExit("--all-template-landmarks applies to the baselines only: register() always "
-                                 "leaves out the unreliable template points; use --methods without sr")
             R = reg.vertices
         elif method == "procrustes":
             R = baselines.procrustes_only(tV[:n_skin], skin_F, face[:468], bary[:468], Pm[:468])
@@ -236,6 +234,9 @@ def main(argv=None) -> int:
                     help="compute nothing: table, JSON and heat-maps from the targets already finished")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "registration"))
     args = ap.parse_args(argv)
+    if args.all_template_landmarks and "sr" in args.methods and not args.collect_only:
+        ap.error("--all-template-landmarks applies to the baselines only (register() always leaves out the "
+                 "unreliable template points); pass --methods without sr, or --collect-only")
     import torch
 
     torch.set_num_threads(args.threads)
