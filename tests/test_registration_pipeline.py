@@ -224,6 +224,10 @@ def test_committed_facemesh_template_landmarks_are_reproducible_and_on_the_skin(
     path = save_template_facemesh_landmarks(tmp_path / "lm.npz", template, committed)
     with pytest.raises(TemplateMismatchError, match="made for template"):
         template_facemesh_landmarks(other, path)
+    from sphear_core.errors import ModelFileError
+
+    with pytest.raises(ModelFileError, match="does not exist"):
+        template_facemesh_landmarks(template, tmp_path / "missing.npz")
 
 
 def test_snap_to_surface_lands_on_the_mesh_and_keeps_missing_rows():

@@ -107,7 +107,7 @@ def template_facemesh_landmarks(template, path=None) -> SurfaceLandmarks:
     from sphear_core.io.modelfile import load_model_file
 
     p = Path(path) if path is not None else ASSET
-    if p.is_file():
+    if p.is_file() or path is not None:  # a given path that does not exist is an error
         try:
             mf = load_model_file(p, component=COMPONENT, template_hash=template.hash)
         except TemplateMismatchError:
