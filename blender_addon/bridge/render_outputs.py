@@ -8,14 +8,13 @@ the generator computes them exactly from the model with the same camera (see
 
 from __future__ import annotations
 
-import contextlib
-import os
 import struct
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from sphear_core._quiet import muted_fd
 from sphear_core.errors import InputError
 
 GPU_BACKENDS = ("OPTIX", "CUDA", "HIP", "ONEAPI", "METAL")
@@ -144,26 +143,9 @@ def set_seed(scene, seed: int) -> None:
         scene.cycles.seed = int(seed) % (2**31 - 1)
 
 
-@contextlib.contextmanager
 def _quiet_stdout(enabled: bool):
     """Send fd 1 to /dev/null while rendering (Blender prints a line per tile and one per saved file)."""
-    if not enabled:
-        yield
-        return
-    try:
-        sys.stdout.flush()
-        saved = os.dup(1)
-        devnull = os.open(os.devnull, os.O_WRONLY)
-    except (OSError, ValueError, AttributeError):
-        yield
-        return
-    try:
-        os.dup2(devnull, 1)
-        yield
-    finally:
-        os.dup2(saved, 1)
-        os.close(saved)
-        os.close(devnull)
+    return muted_fd(1, sys.stdout, enabled, flush_on_exit=False)
 
 
 def decode_tga(data: bytes) -> np.ndarray:

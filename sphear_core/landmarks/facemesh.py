@@ -9,13 +9,13 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import os
 import sys
 from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
 
+from sphear_core._quiet import muted_fd
 from sphear_core.errors import InputError, MissingDependencyError, ShapeError
 
 __all__ = ["N_FACEMESH_LANDMARKS", "FaceMeshDetections", "FaceMeshDetector", "detect_facemesh"]
@@ -54,7 +54,6 @@ def _import_face_mesh():
     return face_mesh
 
 
-@contextlib.contextmanager
 def _quiet_stderr(enabled: bool):
     """Send fd 2 to /dev/null while mediapipe's C++ graph starts (its glog/absl lines bypass Python).
 
@@ -62,25 +61,7 @@ def _quiet_stderr(enabled: bool):
     file descriptor is muted, only around graph start-up and inferences until the first face is
     found, which is where they are written. If the descriptors cannot be juggled, nothing is muted.
     """
-    if not enabled:
-        yield
-        return
-    try:
-        sys.stderr.flush()
-        saved = os.dup(2)
-        devnull = os.open(os.devnull, os.O_WRONLY)
-    except (OSError, ValueError, AttributeError):
-        yield
-        return
-    try:
-        os.dup2(devnull, 2)
-        yield
-    finally:
-        with contextlib.suppress(OSError, ValueError, AttributeError):
-            sys.stderr.flush()
-        os.dup2(saved, 2)
-        os.close(saved)
-        os.close(devnull)
+    return muted_fd(2, sys.stderr, enabled)
 
 
 def _check_image(image, index: int) -> np.ndarray:
