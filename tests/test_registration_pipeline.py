@@ -133,7 +133,7 @@ def test_refinement_puts_landmarks_on_the_surface_and_reduces_reprojection():
     assert np.linalg.norm(rr.points - truth, axis=1).mean() < np.linalg.norm(start - truth, axis=1).mean()
     # with the scan itself: the result lies exactly on it and no point's reprojection got worse
     # than at its closest-point start
-    from sphear_core.landmarks.template_facemesh import snap_to_surface
+    from sphear_core.ops.proximity import snap_to_surface
 
     rs = refine_on_surface(emb, start, obs, cams, vis, iterations=150, lr=0.01, surface=(V, F))
     assert np.allclose(snap_to_surface(rs.points, V, F)[3], 0.0, atol=1e-9)
@@ -231,7 +231,7 @@ def test_committed_facemesh_template_landmarks_are_reproducible_and_on_the_skin(
 
 
 def test_snap_to_surface_lands_on_the_mesh_and_keeps_missing_rows():
-    from sphear_core.landmarks.template_facemesh import snap_to_surface
+    from sphear_core.ops.proximity import snap_to_surface
 
     V, F = _ico(n=3, r=0.1)
     rng = np.random.default_rng(0)

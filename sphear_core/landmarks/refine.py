@@ -86,7 +86,7 @@ def refine_on_surface(embedding, points3d: np.ndarray, points2d: np.ndarray, cam
 
     start = P0[idx]
     if surface is not None:
-        from sphear_core.landmarks.template_facemesh import snap_to_surface
+        from sphear_core.ops.proximity import snap_to_surface
 
         start = snap_to_surface(start, *surface)[0]
     q0 = embedding.encode(start.astype(np.float32))

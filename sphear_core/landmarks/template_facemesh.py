@@ -60,24 +60,10 @@ class SurfaceLandmarks:
         return np.where(self.valid[:, None], P, np.nan)
 
 
-def snap_to_surface(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray):
-    """Closest points on (vertices, faces) of (L, 3) ``points`` (NaN rows stay NaN).
-
-    Returns ``(snapped (L, 3), face (L,), bary (L, 3), distance (L,))``.
-    """
-    from sphear_core.ops.proximity import ExactSurfaceProjector
-
-    P = np.asarray(points, np.float64)
-    ok = np.isfinite(P).all(1)
-    p, f, b, d = ExactSurfaceProjector(np.asarray(vertices, np.float64), np.asarray(faces)).project(np.where(
-        ok[:, None], P, 0.0))
-    p = np.where(ok[:, None], p, np.nan)
-    return p, np.where(ok, f, -1), np.where(ok[:, None], b, np.nan), np.where(ok, d, np.nan)
-
-
 def compute_template_facemesh_landmarks(template) -> SurfaceLandmarks:
     """Run the automatic landmark pipeline on the template's outer skin and snap onto it (~15 s)."""
     from sphear_core.landmarks.multiview import default_views, detect_landmarks_multiview
+    from sphear_core.ops.proximity import snap_to_surface
     from sphear_core.registration.prior import template_surface
     from sphear_core.template.parts import OUTER_SKIN_PARTS
 

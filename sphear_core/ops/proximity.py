@@ -95,6 +95,13 @@ class SurfaceProjector:
         self._tree = cKDTree(self._samples)
         self.k = min(k, len(self._samples))
 
+    def _facing(self, d2: np.ndarray, cand: np.ndarray, normals: np.ndarray, min_cos: float) -> np.ndarray:
+        """Squared distances (n, k) to candidate faces ``cand`` (n, k), inf where a face's normal
+        is not within ``min_cos`` of the point's ``normals`` (n, 3); rows with no such face keep all."""
+        ok = (self.normals[cand] * normals[:, None]).sum(-1) > min_cos
+        ok[~ok.any(1)] = True
+        return np.where(ok, d2, np.inf)
+
     def project(self, points: np.ndarray, normals: np.ndarray | None = None, min_cos: float = 0.0,
                 chunk: int = 8192) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Closest surface points.
@@ -127,9 +134,7 @@ class SurfaceProjector:
                 cp, bary = closest_point_on_triangles(p[:, None], tri[:, :, 0], tri[:, :, 1], tri[:, :, 2])
                 d2 = ((cp - p[:, None]) ** 2).sum(-1)
                 if nrm is not None:
-                    ok = (self.normals[cand] * nrm[idx][:, None]).sum(-1) > min_cos
-                    ok[~ok.any(1)] = True
-                    d2 = np.where(ok, d2, np.inf)
+                    d2 = self._facing(d2, cand, nrm[idx], min_cos)
                 j = np.argmin(d2, axis=1)
                 r = np.arange(len(p))
                 out_p[idx] = cp[r, j]
@@ -232,9 +237,7 @@ class ExactSurfaceProjector(SurfaceProjector):
             cp, bary, d2 = self._closest_among(pts, pid, cand.ravel())
             d2 = d2.reshape(len(idx), -1)
             if nrm is not None:
-                ok = (self.normals[cand] * nrm[idx][:, None]).sum(-1) > min_cos
-                ok[~ok.any(1)] = True
-                d2 = np.where(ok, d2, np.inf)
+                d2 = self._facing(d2, cand, nrm[idx], min_cos)
             j = np.argmin(d2, axis=1)
             r = np.arange(len(idx))
             flat = r * cand.shape[1] + j
@@ -264,3 +267,16 @@ class ExactSurfaceProjector(SurfaceProjector):
             p_ids = pid[sel]
             out_p[p_ids], out_f[p_ids], out_b[p_ids], out_d[p_ids] = cp[sel], fid[sel], bary[sel], np.sqrt(d2[sel])
         return out_p, out_f, out_b, out_d
+
+
+def snap_to_surface(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray):
+    """Closest points on (vertices, faces) of (L, 3) ``points`` (NaN rows stay NaN).
+
+    Returns ``(snapped (L, 3), face (L,), bary (L, 3), distance (L,))``.
+    """
+    P = np.asarray(points, np.float64)
+    ok = np.isfinite(P).all(1)
+    p, f, b, d = ExactSurfaceProjector(np.asarray(vertices, np.float64), np.asarray(faces)).project(np.where(
+        ok[:, None], P, 0.0))
+    p = np.where(ok[:, None], p, np.nan)
+    return p, np.where(ok, f, -1), np.where(ok[:, None], b, np.nan), np.where(ok, d, np.nan)

@@ -230,7 +230,7 @@ def scan_landmarks_auto(V, F, *, refine="snap", refine_steps: int = 1500, seed: 
             "triangulation_reproj_px_median": float(np.nanmedian(mv.triangulation.reproj_error_px))}
     P = np.where(mv.valid[:, None], mv.points3d, np.nan).astype(np.float64)
     if mode == "snap" and mv.valid.sum() > 0:
-        from sphear_core.landmarks.template_facemesh import snap_to_surface
+        from sphear_core.ops.proximity import snap_to_surface
 
         P, _, _, dist = snap_to_surface(P, V, F)
         info["snap_distance_mm_median"] = float(np.nanmedian(dist) * 1e3)
