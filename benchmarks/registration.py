@@ -36,8 +36,11 @@ from sphear_core.template.sources import load_ict  # noqa: E402
 from sphear_core.template.template import load_template  # noqa: E402
 
 FACE_PARTS = ("face", "lips", "ear_left", "ear_right")
-METHODS = ("sr", "procrustes", "nricp", "dt")
-LABELS = {"sr": "SR (ours)", "procrustes": "Procrustes", "nricp": "NR-ICP (amberg)", "dt": "DT-style (sumner)"}
+METHODS = ("sr", "sr_proj", "procrustes", "nricp", "dt")
+LABELS = {"sr": "SR (ours)", "sr_proj": "SR + projection", "procrustes": "Procrustes", "nricp": "NR-ICP (amberg)",
+          "dt": "DT-style (sumner)"}
+# sr_proj is the SR result of the same run snapped onto the scan (register(project="scan")); it is
+# derived from a saved SR result, so it costs seconds, not a second registration
 
 
 def evaluate(template, R, tgt, lm_scan_gt, P_scan) -> dict:
@@ -57,12 +60,20 @@ def evaluate(template, R, tgt, lm_scan_gt, P_scan) -> dict:
     gt_face = SurfaceProjector(np.nan_to_num(tgt.gt_vertices[:n]), face_F)  # the face region on the target
     near_face = gt_face.project(sample)[3] < 2e-3
     d_s2t = SurfaceProjector(R, face_F).project(sample[near_face])[3] * 1e3
-    lm_err = np.linalg.norm(P_scan[:468] - lm_scan_gt[:468], axis=1) * 1e3
+    # the same scan points against the whole registered outer skin: near the face region's border a
+    # point's closest registered surface may lie just outside that region, which the distance to
+    # the face region alone counts as a surface error (it is a correspondence error)
+    d_s2t_skin = SurfaceProjector(R, skin_F).project(sample[near_face])[3] * 1e3
+    lm_err = (np.full(468, np.nan) if P_scan is None  # filled in by the caller
+              else np.linalg.norm(P_scan[:468] - lm_scan_gt[:468], axis=1) * 1e3)
+    found = np.isfinite(lm_err).any()
     return {
         "corr_face_mean": float(err[face].mean()), "corr_face_median": float(np.median(err[face])),
         "corr_outer_mean": float(err[outer].mean()), "corr_outer_median": float(np.median(err[outer])),
         "t2s_mean": float(d_t2s.mean()), "s2t_mean": float(d_s2t.mean()),
-        "landmark_mean": float(np.nanmean(lm_err)), "landmark_median": float(np.nanmedian(lm_err)),
+        "s2t_skin_mean": float(d_s2t_skin.mean()), "s2t_skin_median": float(np.median(d_s2t_skin)),
+        "landmark_mean": float(np.nanmean(lm_err)) if found else float("nan"),
+        "landmark_median": float(np.nanmedian(lm_err)) if found else float("nan"),
         "landmark_per_point_mm": np.nan_to_num(lm_err, nan=-1.0).astype(np.float32).tolist(),
         "per_vertex_error_mm": err.astype(np.float32).tolist(),
     }
@@ -101,25 +112,63 @@ def run_target(template, ict, idx, variant, expression, args, cache: Path) -> di
     """One target's results (cached as JSON); None when another process is computing it."""
     name = f"{variant}_{'expr' if expression else 'neutral'}_{idx:02d}"
     out = cache / f"{name}.json"
-    if out.is_file():
-        return json.loads(out.read_text())
-    if args.collect_only:
-        return None
+    done = json.loads(out.read_text()) if out.is_file() else None
+    # a finished target without sr_proj gets it from its saved SR result (targets from before the
+    # SR vertices were saved have none and keep their methods)
+    add_proj = (done is not None and "sr_proj" in args.methods and "sr_proj" not in done["methods"]
+                and (cache / f"{name}_sr.npy").is_file())
+    if done is not None and not add_proj or args.collect_only:
+        return done
     lock = cache / f"{name}.lock"
     if not _claim(lock):
         print(f"  {name}: being computed by another process, skipped here", flush=True)
         return None
     try:
+        if add_proj:
+            tgt = _target(template, ict, idx, variant, expression, name)
+            R = np.load(cache / f"{name}_sr.npy").astype(np.float64)
+            done["methods"]["sr_proj"] = _projected(template, R, tgt, done["methods"]["sr"])
+            _write_json(out, done)
+            return done
         return _run_target(template, ict, idx, variant, expression, args, name, out)
     finally:
         lock.unlink(missing_ok=True)
 
 
+def _seed(idx: int, variant: str, expression: bool) -> int:
+    return 1000 * (1 + ["clean", "noise", "holes"].index(variant)) + 100 * int(expression) + idx
+
+
+def _target(template, ict, idx, variant, expression, name):
+    return make_target(ict, template, np.random.default_rng(_seed(idx, variant, expression)), name=name,
+                       expression=expression, variant=variant)
+
+
+def _projected(template, R_sr, tgt, sr_metrics: dict) -> dict:
+    """Metrics of the SR result projected onto the scan, as register(project="scan") does it."""
+    from sphear_core.registration.pipeline import project_registration
+
+    t0 = time.time()
+    R, rep = project_registration(template, R_sr, tgt.vertices, tgt.faces)
+    m = evaluate(template, R, tgt, None, None)
+    for k in ("landmark_mean", "landmark_median", "landmark_per_point_mm"):
+        m[k] = sr_metrics[k]  # the same landmarks
+    m["seconds"] = sr_metrics["seconds"] + time.time() - t0
+    m["projection"] = rep.to_dict()
+    return m
+
+
+def _write_json(path: Path, obj) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}")
+    tmp.write_text(json.dumps(obj))
+    os.replace(tmp, path)
+
+
 def _run_target(template, ict, idx, variant, expression, args, name: str, out: Path) -> dict:
     from sphear_core.registration.pipeline import register, scan_landmarks_auto
 
-    seed = 1000 * (1 + ["clean", "noise", "holes"].index(variant)) + 100 * int(expression) + idx
-    tgt = make_target(ict, template, np.random.default_rng(seed), name=name, expression=expression, variant=variant)
+    seed = _seed(idx, variant, expression)
+    tgt = _target(template, ict, idx, variant, expression, name)
     t0 = time.time()
     if args.landmarks == "gt":
         # oracle: the template's defined landmarks through the ground-truth correspondence
@@ -151,9 +200,11 @@ def _run_target(template, ict, idx, variant, expression, args, name: str, out: P
     ok[468:] = False
     Pm = np.where(ok[:, None], P, np.nan)
     for method in args.methods:
+        if method == "sr_proj":
+            continue  # derived from sr below
         t0 = time.time()
         if method == "sr":
-            reg = register(tgt.vertices, tgt.faces, landmarks=P, steps=args.steps, seed=seed,
+            reg = register(tgt.vertices, tgt.faces, landmarks=P, steps=args.steps, seed=seed, project="none",
                            prior=None if args.no_prior else "default", w_def=args.w_def,
                            template_landmarks="facemesh" if args.landmarks == "auto"
                            and args.template_landmarks == "facemesh" else "defined")
@@ -165,13 +216,14 @@ def _run_target(template, ict, idx, variant, expression, args, name: str, out: P
                                 tgt.faces, face[:468], bary[:468], Pm[:468])
         dt = time.time() - t0
         m = evaluate(template, R, tgt, lm_gt, P)
+        np.save(out.with_name(f"{name}_{method}.npy"), np.asarray(R, np.float32))  # for re-evaluation
         m["seconds"] = dt
         result["methods"][method] = m
         print(f"  {name} {method:10s} corr(face) {m['corr_face_mean']:.3f} mm  s2t {m['s2t_mean']:.3f} mm  "
               f"{dt:.0f} s", flush=True)
-    tmp = out.with_name(f".{out.name}.{os.getpid()}")
-    tmp.write_text(json.dumps(result))
-    os.replace(tmp, out)
+        if method == "sr" and "sr_proj" in args.methods:
+            result["methods"]["sr_proj"] = _projected(template, R, tgt, m)
+    _write_json(out, result)
     return result
 
 
@@ -234,6 +286,8 @@ def main(argv=None) -> int:
                     help="compute nothing: table, JSON and heat-maps from the targets already finished")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "registration"))
     args = ap.parse_args(argv)
+    if "sr_proj" in args.methods and "sr" not in args.methods and not args.collect_only:
+        ap.error("sr_proj is derived from sr: pass both")
     if args.all_template_landmarks and "sr" in args.methods and not args.collect_only:
         ap.error("--all-template-landmarks applies to the baselines only (register() always leaves out the "
                  "unreliable template points); pass --methods without sr, or --collect-only")
@@ -259,7 +313,7 @@ def main(argv=None) -> int:
     # table like Tab. 2: method x (neutral, expression), per variant
     rows = []
     print(f"\nmean per-vertex correspondence error on the face (mm, mean +- std over targets); steps={args.steps}")
-    hdr = f"{'variant':8s} {'method':20s} {'neutral':>16s} {'expressions':>16s} {'s2t (clean)':>12s} {'t2s':>8s} {'lmk':>7s} {'sec':>7s}"
+    hdr = f"{'variant':8s} {'method':20s} {'neutral':>16s} {'expressions':>16s} {'s2t':>7s} {'s2t skin':>9s} {'t2s':>7s} {'lmk':>7s} {'sec':>7s}"
     print(hdr)
     summary = {}
     for variant in args.variants:
@@ -276,26 +330,49 @@ def main(argv=None) -> int:
                 continue
             s2t = np.mean([x["s2t_mean"] for x in allr])
             t2s = np.mean([x["t2s_mean"] for x in allr])
+            # targets from before the whole-skin distance was recorded have none
+            skin = [x["s2t_skin_mean"] for x in allr if "s2t_skin_mean" in x]
+            s2t_skin = float(np.mean(skin)) if skin else float("nan")
             lmk = np.mean([x["landmark_mean"] for x in allr])
             sec = np.median([x["seconds"] for x in allr])
             fmt = lambda c: f"{c[0]:.3f} +- {c[1]:.3f}" if c else "-"  # noqa: E731
             print(f"{variant:8s} {LABELS[method]:20s} {fmt(cells.get(False)):>16s} {fmt(cells.get(True)):>16s} "
-                  f"{s2t:12.3f} {t2s:8.3f} {lmk:7.2f} {sec:7.0f}")
+                  f"{s2t:7.3f} {s2t_skin:9.3f} {t2s:7.3f} {lmk:7.2f} {sec:7.0f}")
             summary[f"{variant}/{method}"] = {
                 "neutral_mean_mm": cells.get(False, (np.nan,))[0], "expression_mean_mm": cells.get(True, (np.nan,))[0],
                 "neutral_std_mm": cells.get(False, (0, np.nan))[1], "expression_std_mm": cells.get(True, (0, np.nan))[1],
                 "n_targets": len(allr),
                 "corr_face_median_mm": float(np.median([x["corr_face_median"] for x in allr])),
-                "s2t_mean_mm": s2t, "t2s_mean_mm": t2s, "landmark_mean_mm": lmk, "median_seconds": sec,
+                "s2t_mean_mm": s2t, "s2t_skin_mean_mm": s2t_skin, "s2t_skin_n_targets": len(skin),
+                "t2s_mean_mm": t2s, "landmark_mean_mm": lmk, "median_seconds": sec,
             }
             rows.append(summary[f"{variant}/{method}"])
     for variant in args.variants:
-        sr, nr = summary.get(f"{variant}/sr"), summary.get(f"{variant}/nricp")
-        if sr and nr:
-            ratio = {k: sr[k] / nr[k] for k in ("neutral_mean_mm", "expression_mean_mm")}
-            summary[f"{variant}/sr_over_nricp"] = ratio
-            print(f"{variant}: SR / NR-ICP face correspondence: neutral {ratio['neutral_mean_mm']:.2f}, "
-                  f"expressions {ratio['expression_mean_mm']:.2f} (target <= 0.33)")
+        for ours in ("sr", "sr_proj"):
+            sr, nr = summary.get(f"{variant}/{ours}"), summary.get(f"{variant}/nricp")
+            if sr and nr:
+                ratio = {k: sr[k] / nr[k] for k in ("neutral_mean_mm", "expression_mean_mm")}
+                summary[f"{variant}/{ours}_over_nricp"] = ratio
+                print(f"{variant}: {LABELS[ours]} / NR-ICP face correspondence: neutral {ratio['neutral_mean_mm']:.2f}, "
+                      f"expressions {ratio['expression_mean_mm']:.2f} (target <= 0.33)")
+    # the targets that have every method (sr_proj is missing on targets run before it existed)
+    paired = [r for r in results if all(m in r["methods"] for m in args.methods)]
+    if paired and len(paired) < len(results):
+        print(f"\nthe {len(paired)} targets with every method (mm: face correspondence / scan->template "
+              f"whole skin / template->scan):")
+        for variant in args.variants:
+            rs = [r for r in paired if r["variant"] == variant]
+            if not rs:
+                continue
+            cells = {}
+            for method in args.methods:
+                ms = [r["methods"][method] for r in rs]
+                cells[method] = {k: float(np.mean([x[k] for x in ms]))
+                                 for k in ("corr_face_mean", "s2t_skin_mean", "t2s_mean")}
+            summary[f"{variant}/paired"] = {"n_targets": len(rs), **cells}
+            print(f"  {variant} ({len(rs)}): " + "; ".join(
+                f"{LABELS[m]} {c['corr_face_mean']:.2f} / {c['s2t_skin_mean']:.3f} / {c['t2s_mean']:.3f}"
+                for m, c in cells.items()))
     if "sr" in args.methods and any("sr" in r["methods"] for r in results):
         hm = heatmap(template, results, "sr", out / "heatmap_sr.png")
         summary["heatmap_sr_mean_mm"] = hm

@@ -124,7 +124,7 @@ def cmd_register(args) -> int:
     scan = Path(args.scan)
     kw = dict(template=template, landmarks=args.landmarks, steps=args.steps, seed=args.seed, device=args.device,
               refine_landmarks="none" if args.no_refine else args.refine,
-              template_landmarks=args.template_landmarks)
+              template_landmarks=args.template_landmarks, project=args.project)
     if scan.is_dir():
         n = sum(1 for p in scan.iterdir() if p.suffix.lower() in SCAN_SUFFIXES)
         print(f"registering {n} scans from {scan} into {args.out} (finished ones are skipped)")
@@ -199,6 +199,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--template-landmarks", default="auto", choices=("auto", "facemesh", "defined"),
                    help="template side of the landmark loss: FaceMesh's view of the template (cancels the "
                         "detector's offsets), the defined 478 points, or auto (facemesh for auto landmarks)")
+    p.add_argument("--project", default="scan", choices=("scan", "none"),
+                   help="snap the result onto the scan where it is within 2 mm (default), or keep the "
+                        "embedding's surface as it is")
     p.set_defaults(func=cmd_register)
     for name, target, fn, text in (("data", "geometry", "make_data_main", "make a model's training data"),
                                    ("train", "geometry", "train_geometry_main", "train a model component"),

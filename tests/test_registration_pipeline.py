@@ -167,6 +167,9 @@ def test_register_folder_is_resumable(tmp_path, template):
             assert (d / f).is_file(), f
         m = json.loads((d / "metrics.json").read_text())
         assert m["steps"] == 15 and m["template_hash"] == template.hash
+        # projected onto the scan by default; the embedding's own fit is reported beside it
+        assert m["projection"]["snapped"] + m["projection"]["extended"] > 0
+        assert m["template_to_scan_mm"]["mean"] <= m["embedding_template_to_scan_mm"]["mean"] + 1e-6
     (out / "head1" / "metrics.json").unlink()  # as if killed before finishing head1
     rows = register_folder(scans, out, **kw)
     assert rows[0]["status"].startswith("skipped") and rows[1]["status"] == "ok"
@@ -258,3 +261,41 @@ def test_bad_landmark_options_are_refused(template):
     assert _refine_mode(True) == "embedding" and _refine_mode(False) == "none" and _refine_mode("snap") == "snap"
     with pytest.raises(InputError, match="refine"):
         _refine_mode("closest")
+
+
+def test_projection_snaps_onto_the_scan_but_not_into_its_holes():
+    from sphear_core.registration.projection import project_onto_scan
+
+    R0, F = _ico(n=3, r=0.1)
+    u = R0 / np.linalg.norm(R0, axis=1, keepdims=True)
+    R = u * (0.1 + 8e-4 * np.sin(7 * u[:, 0]) * np.cos(5 * u[:, 1]))[:, None]  # up to 0.8 mm off
+    S, G = _ico(n=6, r=0.1)
+    holes = np.arange(0, len(R), 61)  # small holes (1.5 mm) right under a few vertices
+    G = G[np.linalg.norm(S[G].mean(1)[:, None] - 0.1 * u[holes][None], axis=2).min(1) > 1.5e-3]
+    P, rep = project_onto_scan(R, F, S, G)
+    rad = np.linalg.norm(P, axis=1)
+    away = np.ones(len(R), bool)
+    away[holes] = False
+    assert np.abs(rad[away] - 0.1).max() < 2e-5  # on the scan (its chords sit < 0.02 mm inside)
+    assert np.abs(np.linalg.norm(R, axis=1)[away] - 0.1).max() > 5e-4  # and were not before
+    # over a hole: not pulled sideways onto its rim (that is 1.5 mm away), only extended smoothly
+    tangential = np.linalg.norm((P - R) - ((P - R) * u).sum(1, keepdims=True) * u, axis=1)
+    assert tangential[holes].max() < 2e-4
+    assert rep.snapped == away.sum() and rep.extended == len(holes)
+    P2, rep2 = project_onto_scan(R, F, S, G[:, ::-1])  # a scan with inward normals: found and used
+    assert rep2.snapped == rep.snapped and np.abs(P2 - P).max() < 5e-5  # closest-point round-off
+    far = R * 1.05  # 5 mm off everywhere: beyond max_distance, nothing snaps or moves
+    P3, rep3 = project_onto_scan(far, F, S, G)
+    assert rep3.snapped == 0 and np.allclose(P3, far)
+    with pytest.raises(InputError, match="NaN"):
+        project_onto_scan(np.where(np.arange(len(R))[:, None] == 3, np.nan, R), F, S, G)
+    with pytest.raises(InputError, match="passes"):
+        project_onto_scan(R, F, S, G, passes=0)
+
+
+def test_register_refuses_an_unknown_projection(template):
+    from sphear_core.registration.pipeline import register
+
+    V, F = _ico()
+    with pytest.raises(InputError, match="project"):
+        register(V, F, template=template, landmarks=np.zeros((478, 3)), project="nearest", steps=1)

@@ -23,6 +23,7 @@ import numpy as np
 from sphear_core._checks import check_shape
 from sphear_core.errors import InputError, MeshError
 from sphear_core.ops.topology import manifold_report
+from sphear_core.registration.projection import PROJECT_MODES, project_onto_scan
 
 log = logging.getLogger(__name__)
 
@@ -147,7 +148,8 @@ class Registration:
     def register_points(self, template_points: np.ndarray) -> np.ndarray:
         """Any points on the template skin surface (e.g. a subdivided template) -> the scan, (N, 3).
 
-        One forward pass, no retraining: this is how a finer tessellation is registered.
+        One forward pass, no retraining: this is how a finer tessellation is registered. These
+        are the embedding's points, without the final projection onto the scan (``project``).
         """
         aligned = self.embedding.register(np.asarray(template_points, np.float32)).astype(np.float64)
         return self.alignment.invert(aligned)
@@ -256,9 +258,27 @@ def _surface_distance(A_V, A_F, points) -> np.ndarray:
 TEMPLATE_LANDMARKS = ("auto", "defined", "facemesh")
 
 
+def _mm(d: np.ndarray) -> dict:
+    return {"mean": float(d.mean() * 1e3), "median": float(np.median(d) * 1e3)}
+
+
+def project_registration(template, vertices, scan_V, scan_F, **options):
+    """Skin vertices of a registration (V_skin, 3) with the outer skin projected onto the scan
+    (:func:`.projection.project_onto_scan`, ``options`` passed on) and the sockets and neck cap
+    following by the harmonic extension. Returns ``(vertices (V_skin, 3), ProjectionReport)``."""
+    from sphear_core.registration.prior import extend_into_sockets, outer_skin
+
+    ids, F_outer = outer_skin(template)
+    remap = -np.ones(template.n_vertices, np.int64)
+    remap[ids] = np.arange(len(ids))
+    R = np.asarray(vertices, np.float64)
+    R_outer, report = project_onto_scan(R[ids], remap[F_outer], scan_V, scan_F, **options)
+    return extend_into_sockets(template, ids, R_outer), report
+
+
 def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10000, seed: int = 0,
              device="cpu", refine_landmarks="snap", template_landmarks="auto", prior="default",
-             progress_callback=None, name: str = "scan", **train_options) -> Registration:
+             project="scan", progress_callback=None, name: str = "scan", **train_options) -> Registration:
     """Register the template's skin to a scan.
 
     ``landmarks``: "auto" or a (478, 3) array in the scan's units (NaN = missing).
@@ -270,6 +290,9 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
     ``prior``: "default" (the committed template prior, see :mod:`.prior`), a path, or None to
     train from random weights as in the paper. The scan is similarity-aligned to the template by
     its landmarks before training and the result mapped back, so the scan may be in any pose.
+    ``project``: "scan" (default) snaps the registered outer skin onto the scan where it is within
+    2 mm (:func:`.projection.project_onto_scan`, not in the paper); "none" keeps the embedding's
+    R = g(f(V_t, c_t), c_s) as it is. Either way ``metrics`` reports the embedding's own fit too.
     """
     from dataclasses import replace
 
@@ -285,6 +308,8 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
     from sphear_core.template.template import default_template
 
     t0 = time.time()
+    if project not in PROJECT_MODES:
+        raise InputError(f"project must be one of {PROJECT_MODES}, got {project!r}")
     if template_landmarks not in TEMPLATE_LANDMARKS:
         raise InputError(f"template_landmarks must be one of {TEMPLATE_LANDMARKS}, got {template_landmarks!r}")
     tpl = template or default_template()
@@ -335,14 +360,23 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
     R = extend_into_sockets(tpl, outer_ids, R_outer)
     skin_F = tpl.faces[tpl.skin_faces]
     outer_F = Ft[np.all(Ft < len(outer_ids), axis=1)]
+    s2t_points = V[rng.choice(len(V), size=min(len(V), 20000), replace=False)]
+    fit = {}
+    proj_report = None
+    if project == "scan":
+        # the embedding's own surface fit, then the projection's
+        fit["embedding_template_to_scan_mm"] = _mm(_surface_distance(V, F, R_outer))
+        fit["embedding_scan_to_template_mm"] = _mm(_surface_distance(R_outer, outer_F, s2t_points))
+        R, proj_report = project_registration(tpl, R, V, F)
+        R_outer = R[outer_ids]
     d_t2s = _surface_distance(V, F, R_outer)
-    d_s2t = _surface_distance(R_outer, outer_F, V[rng.choice(len(V), size=min(len(V), 20000), replace=False)])
+    d_s2t = _surface_distance(R_outer, outer_F, s2t_points)
     metrics = {
         "scan": name, "steps": steps, "seed": seed, "device": str(device), "warm_start": warm is not None,
         "seconds": round(time.time() - t0, 2),
         "landmarks": {**lm_info, "used": int(use.sum())},
-        "template_to_scan_mm": {"mean": float(d_t2s.mean() * 1e3), "median": float(np.median(d_t2s) * 1e3)},
-        "scan_to_template_mm": {"mean": float(d_s2t.mean() * 1e3), "median": float(np.median(d_s2t) * 1e3)},
+        "template_to_scan_mm": _mm(d_t2s), "scan_to_template_mm": _mm(d_s2t), **fit,
+        "projection": proj_report.to_dict() if proj_report is not None else None,
         "scan_report": {k: v for k, v in rep.__dict__.items()},
         "template_hash": tpl.hash,
     }
