@@ -476,3 +476,30 @@ def test_registration_package_imports_without_torch_until_needed():
             "from sphear_core.registration.sampling import sample_surface; "
             "assert 'torch' not in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+@pytest.mark.parametrize("kick", [0.02, 0.5])  # the loss jumps; the loss turns NaN
+def test_a_collapsed_embedding_training_is_restored_and_slowed(kick):
+    """The divergence guard: weights wrecked mid-run (as a Siren collapse leaves them) come back
+    from the best window, the learning rate halves, and the restart is recorded."""
+    import torch
+
+    from sphear_core.registration.train import GUARD_WINDOW, SurfaceTrainer, _config
+
+    V, F = icosphere(3)
+    tr = SurfaceTrainer(V, F, _config(steps=4 * GUARD_WINDOW, seed=0))
+    before = {}
+
+    def wreck(step, steps, losses):
+        if step > 2 * GUARD_WINDOW + 40 and not before:
+            before["rec"] = tr.result().reconstruction_error_mm(V)
+            tr.module.train()
+            with torch.no_grad():
+                for p in tr.module.parameters():
+                    p.add_(kick * torch.randn(p.shape, generator=torch.Generator().manual_seed(1)))
+
+    tr.run(wreck, callback_every=50)
+    emb = tr.result()
+    assert len(tr.restarts) == 1 and tr.restarts[0]["step"] == 3 * GUARD_WINDOW, tr.restarts
+    assert tr.lr_scale == 0.5 and emb.info["restarts"] == tr.restarts
+    assert emb.reconstruction_error_mm(V) < 1.5 * before["rec"]

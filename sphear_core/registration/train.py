@@ -37,7 +37,9 @@ gave 2.0 / 5.0 / 14.6 mm correspondence error after 300 steps (radial projection
 
 from __future__ import annotations
 
+import copy
 import logging
+import math
 import time
 from dataclasses import asdict, dataclass, replace
 from typing import Callable, Mapping
@@ -63,6 +65,10 @@ from sphear_core.registration.siren import Modulation, hessian_frobenius_sq
 log = logging.getLogger(__name__)
 
 HESSIAN_MODES = ("closed", "autograd", "none")
+# divergence guard (see _Trainer.run): window of steps, rise that counts as a collapse, most restarts
+GUARD_WINDOW = 100
+GUARD_RISE = 1.5
+GUARD_MAX_RESTARTS = 3
 MIN_LANDMARKS = 3
 
 ProgressCallback = Callable[[int, int, Mapping[str, float]], None]
@@ -166,6 +172,9 @@ class _Trainer:
         self.opt = torch.optim.Adam(self.module.parameters(), lr=cfg.lr)
         self.gen = torch.Generator(device=device).manual_seed(sample_seed)
         self.step_index = 0
+        self.lr_scale = 1.0
+        self.restarts: list[dict] = []
+        self._last_rec: torch.Tensor | None = None
 
     def _reg(self, y: torch.Tensor, codes: torch.Tensor | None, step: int) -> torch.Tensor | None:
         """L_reg at sphere points y (K, M, 3) for K codes (K, 3) (K = 1, codes None: unmodulated)."""
@@ -189,20 +198,61 @@ class _Trainer:
 
     def _finish(self, loss: torch.Tensor, step: int) -> None:
         for group in self.opt.param_groups:
-            group["lr"] = lr_schedule(step, self.cfg.steps, self.cfg.lr, self.cfg.lr_final_fraction,
-                                      self.cfg.lr_warmup)
+            group["lr"] = self.lr_scale * lr_schedule(step, self.cfg.steps, self.cfg.lr, self.cfg.lr_final_fraction,
+                                                      self.cfg.lr_warmup)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         self.opt.step()
 
+    def _snapshot(self) -> dict:
+        return {"module": {k: v.detach().clone() for k, v in self.module.state_dict().items()},
+                "opt": copy.deepcopy(self.opt.state_dict())}
+
+    def _guard(self, window_mean: float, best: list) -> None:
+        """Divergence guard, once per window: Siren training at the full learning rate can
+        collapse (on the ICT head, A.1 at 20k steps: 0.3 mm -> 21 mm, never recovering). When a
+        window's mean L_rec rises above GUARD_RISE x the best window's (or is NaN), the weights and optimiser
+        state of the best window come back and the learning rate is halved (recorded in
+        ``restarts`` and the result's info). After GUARD_MAX_RESTARTS it only warns, once."""
+        finite = math.isfinite(window_mean)
+        if finite and (best[0] is None or window_mean < best[0]):
+            best[0], best[1] = window_mean, self._snapshot()
+            return
+        if best[0] is None or finite and not window_mean > GUARD_RISE * best[0] \
+                or len(self.restarts) > GUARD_MAX_RESTARTS:
+            return
+        if len(self.restarts) == GUARD_MAX_RESTARTS:
+            self.restarts.append({"step": self.step_index, "rec": window_mean, "best_rec": best[0], "gave_up": True})
+            log.warning("embedding training diverged again at step %d (L_rec %.4g, best %.4g) after %d restarts; "
+                        "no more restarts: the result may be poor, try a lower lr", self.step_index, window_mean,
+                        best[0], GUARD_MAX_RESTARTS)
+            return
+        self.module.load_state_dict(best[1]["module"])
+        self.opt.load_state_dict(best[1]["opt"])
+        self.lr_scale *= 0.5
+        self.restarts.append({"step": self.step_index, "rec": window_mean, "best_rec": best[0],
+                              "lr_scale": self.lr_scale})
+        log.warning("embedding training diverged at step %d (L_rec %.4g, best %.4g): restored the best weights, "
+                    "learning rate x%.3g", self.step_index, window_mean, best[0], self.lr_scale)
+
     def run(self, progress_callback: ProgressCallback | None = None, callback_every: int = 100) -> None:
-        """Run the remaining steps, calling ``progress_callback(step, total, losses)`` periodically."""
+        """Run the remaining steps, calling ``progress_callback(step, total, losses)`` periodically.
+
+        Guarded against divergence (:meth:`_guard`) over windows of GUARD_WINDOW steps.
+        """
         t0 = time.perf_counter()
+        best: list = [None, None]  # best window mean L_rec, its snapshot
+        acc, n_acc = None, 0
         while self.step_index < self.cfg.steps:
             want = progress_callback is not None or log.isEnabledFor(logging.DEBUG)
             last = self.step_index == self.cfg.steps - 1
             report = want and (self.step_index % callback_every == 0 or last)
             losses = self.step(return_losses=report)
+            acc = self._last_rec if acc is None else acc + self._last_rec
+            n_acc += 1
+            if n_acc == GUARD_WINDOW:
+                self._guard(float(acc) / n_acc, best)
+                acc, n_acc = None, 0
             if report:
                 losses["seconds"] = time.perf_counter() - t0
                 log.debug("step %d/%d %s", self.step_index, self.cfg.steps, losses)
@@ -250,6 +300,7 @@ class PairTrainer(_Trainer):
         y_surf, q = torch.split(y, [n, L], dim=1)
         X = torch.stack([X_t, X_s])
         l_rec = rec_loss(X, self.module.decode_with(y_surf, mod_d))
+        self._last_rec = l_rec.detach()
         l_lmks = lmks_loss(q[0], q[1])
         w_reg = w_reg_schedule(k, cfg.steps, cfg.w_reg_start, cfg.w_reg_end)
         loss = l_rec + cfg.w_lmks * l_lmks
@@ -279,7 +330,7 @@ class PairTrainer(_Trainer):
 
     def result(self) -> PairEmbedding:
         self.module.eval()
-        info = {"config": asdict(self.cfg), "steps_done": self.step_index}
+        info = {"config": asdict(self.cfg), "steps_done": self.step_index, "restarts": list(self.restarts)}
         return PairEmbedding(self.module, self.codes[0].cpu().numpy(), self.codes[1].cpu().numpy(),
                              self.norm_t, self.norm_s, info=info)
 
@@ -301,6 +352,7 @@ class SurfaceTrainer(_Trainer):
         cfg, k = self.cfg, self.step_index
         X = self.sampler.sample(cfg.n_surface, self.gen).points
         l_rec = rec_loss(X, self.module.decode_with(self.module.encode_with(X, None), None))
+        self._last_rec = l_rec.detach()
         w_reg = w_reg_schedule(k, cfg.steps, cfg.w_reg_start, cfg.w_reg_end)
         Y = sample_sphere_torch(cfg.n_sphere, self.gen, device=self.device).unsqueeze(0)
         l_reg = self._reg(Y, None, k)
@@ -315,7 +367,8 @@ class SurfaceTrainer(_Trainer):
     def result(self) -> SurfaceEmbedding:
         self.module.eval()
         return SurfaceEmbedding(self.module, self.norm,
-                                info={"config": asdict(self.cfg), "steps_done": self.step_index})
+                                info={"config": asdict(self.cfg), "steps_done": self.step_index,
+                                      "restarts": list(self.restarts)})
 
 
 def fit_pair(template_V, template_F, scan_V, scan_F, template_lmks, scan_lmks, *, steps: int = 10000,
