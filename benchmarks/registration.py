@@ -6,8 +6,8 @@ re-tessellated at 2 mm to an unrelated topology, in three variants: clean, scann
 template skin vertex is known exactly (the template was built on ICT's surface). All methods get
 the same automatic landmarks (16 views, FaceMesh, triangulation, surface refinement).
 
-    python benchmarks/registration.py --n 2 --variants clean noise holes --steps 2000 --threads 1 --out DIR &
-    python benchmarks/registration.py --n 2 --variants clean noise holes --steps 2000 --threads 1 --out DIR
+    python benchmarks/registration.py --n 5 --variants clean noise holes --steps 2000 --threads 1 --out DIR &
+    python benchmarks/registration.py --n 5 --variants clean noise holes --steps 2000 --threads 1 --out DIR
 
 Per-target results are cached as JSON (the benchmark resumes, and several processes may share
 one ``--out`` to use more cores: each claims a target with a lock file). The script prints a
@@ -22,6 +22,7 @@ import os
 import sys
 import time
 import warnings
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -188,6 +189,9 @@ def _run_target(template, ict, idx, variant, expression, args, name: str, out: P
         else:
             face, bary = template.landmarks478
     t_lm = time.time() - t0
+    from sphear_core.landmarks.multiview import LANDMARK_LIGHTS
+
+    lm_info["lights"] = LANDMARK_LIGHTS
     # the ground truth of the landmarks the template side uses (defined, or as FaceMesh sees them)
     lm_gt = gt_landmarks(template, tgt, face, bary)
     result = {"name": name, "variant": variant, "expression": expression, "info": tgt.info,
@@ -227,6 +231,7 @@ def _run_target(template, ict, idx, variant, expression, args, name: str, out: P
     return result
 
 
+OLD_LIGHTS = "renderer default: upper-left key, right fill"
 VMAX_MM = 10.0  # colour scale of the heat-maps: blue 0 mm -> green -> red >= 10 mm
 
 
@@ -391,6 +396,9 @@ def main(argv=None) -> int:
             "template_landmarks": args.template_landmarks, "w_def": args.w_def,
             "template_landmark_max_offset_mm": None if args.all_template_landmarks else 10.0,
             "refine_steps": args.refine_steps, "prior": not args.no_prior,
+            # the detector renders' lighting, per target (those from before it was recorded had the
+            # renderer's default upper-left key and right fill)
+            "landmark_lights": dict(Counter(r["landmarks"].get("lights", OLD_LIGHTS) for r in results)),
             "threads": args.threads, "n_per_cell": args.n, "cpu_count": os.cpu_count()}
     (out / "registration.json").write_text(json.dumps({"meta": meta, "summary": summary}, indent=1, default=float))
     print(f"wrote {out / 'registration.json'}")

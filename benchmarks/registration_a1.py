@@ -42,6 +42,8 @@ def main(argv=None) -> int:
     ap.add_argument("--surfaces", nargs="+", default=["ict_scan_like", "ict_with_sockets"])
     ap.add_argument("--lr", type=float, default=3e-4)
     ap.add_argument("--w-reg-start", type=float, default=1e-3)
+    ap.add_argument("--n-surface", type=int, default=512, help="surface samples per step (the paper: 512)")
+    ap.add_argument("--hessian-every", type=int, default=1, help="evaluate L_reg every k-th step (scaled by k)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "registration_a1.json"))
     args = ap.parse_args(argv)
@@ -58,24 +60,31 @@ def main(argv=None) -> int:
         V, F = surf[sname]
         for arch in args.archs:
             key = f"{sname}/{arch}/{args.steps}"
+            if (args.n_surface, args.hessian_every) != (512, 1):
+                key += f"/n{args.n_surface}/h{args.hessian_every}"
             if key in done["runs"]:
                 continue
             t0 = time.time()
-            emb = fit_single(V, F, steps=args.steps, arch=arch, lr=args.lr, w_reg_start=args.w_reg_start, seed=0)
+            emb = fit_single(V, F, steps=args.steps, arch=arch, lr=args.lr, w_reg_start=args.w_reg_start, seed=0,
+                             n_surface=args.n_surface, hessian_every=args.hessian_every)
             R = emb.reconstruct(V.astype(np.float32)).astype(np.float64)
             err = np.linalg.norm(R - V, axis=1) * 1e3
             row = {"surface": sname, "arch": arch, "steps": args.steps, "vertices": len(V),
+                   "n_surface": args.n_surface, "hessian_every": args.hessian_every,
                    "reconstruction_mm_mean": float(err.mean()), "reconstruction_mm_median": float(np.median(err)),
                    "reconstruction_mm_p99": float(np.percentile(err, 99)),
                    "normal_deg_mean": emb.normal_error_deg(V, F), "seconds": round(time.time() - t0, 1),
+                   "restarts": emb.info.get("restarts", []),  # the divergence guard's (train.py)
                    "load_average": os.getloadavg()[0]}
             done["runs"][key] = row
             out.parent.mkdir(parents=True, exist_ok=True)
             out.write_text(json.dumps(done, indent=1))
             print(json.dumps(row), flush=True)
-    print(f"\n{'surface':18s} {'arch':9s} {'steps':>6s} {'rec mean':>9s} {'median':>7s} {'p99':>7s} {'normal':>7s} {'sec':>6s}")
+    print(f"\n{'surface':18s} {'arch':9s} {'steps':>6s} {'N_s':>5s} {'H every':>7s} {'rec mean':>9s} {'median':>7s} "
+          f"{'p99':>7s} {'normal':>7s} {'sec':>6s}")
     for row in done["runs"].values():
-        print(f"{row['surface']:18s} {row['arch']:9s} {row['steps']:6d} {row['reconstruction_mm_mean']:9.3f} "
+        print(f"{row['surface']:18s} {row['arch']:9s} {row['steps']:6d} {row.get('n_surface', 512):5d} "
+              f"{row.get('hessian_every', 1):7d} {row['reconstruction_mm_mean']:9.3f} "
               f"{row['reconstruction_mm_median']:7.3f} {row['reconstruction_mm_p99']:7.2f} {row['normal_deg_mean']:7.2f} "
               f"{row['seconds']:6.0f}")
     print(f"wrote {out}")

@@ -221,7 +221,8 @@ def test_committed_facemesh_template_landmarks_are_reproducible_and_on_the_skin(
     assert np.nanmedian(d[[33, 133, 362, 263]]) < 3.0  # eye corners
     rel = committed.reliable(template)
     dropped = committed.valid & ~rel.valid
-    assert 20 <= dropped[:468].sum() <= 80 and (d[dropped] > 10.0).all() and (d[rel.valid] <= 10.0).all()
+    # 19 with the symmetric detector lights (41 with the renderer's one-sided key light)
+    assert 10 <= dropped[:468].sum() <= 40 and (d[dropped] > 10.0).all() and (d[rel.valid] <= 10.0).all()
     assert not dropped[groups["lips"]].any() and not dropped[groups["left_eye"]].any()
     other = replace(template, hash="0" * 64)
     path = save_template_facemesh_landmarks(tmp_path / "lm.npz", template, committed)

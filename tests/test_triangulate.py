@@ -158,3 +158,15 @@ def test_occluded_views_and_render_views():
     assert len(images) == 2 and images[0].shape == (64, 64, 3) and images[0].dtype == np.uint8
     assert np.array_equal(images[0], images[1])
     assert not np.array_equal(images[0][32, 32], images[0][0, 0])
+
+
+def test_detector_renders_are_lit_symmetrically():
+    """An off-centre key light darkens one side of the face and FaceMesh then misplaces that side's
+    oval; the detector's renders of a mirror-symmetric mesh must be mirror-symmetric."""
+    m = trimesh.creation.icosphere(subdivisions=4, radius=0.1)
+    cam = look_at(np.array([0.0, 0.1, 0.6]), np.zeros(3), fov_deg=30, width=128, height=128)
+    img = render_views(np.asarray(m.vertices), np.asarray(m.faces), [cam])[0].astype(np.float64)
+    sphere = np.abs(img - img[0, 0]).sum(-1) > 0  # not background
+    assert sphere.mean() > 0.2
+    diff = np.abs(img - img[:, ::-1])[sphere & sphere[:, ::-1]]
+    assert diff.mean() < 1.5, diff.mean()

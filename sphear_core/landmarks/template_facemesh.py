@@ -31,9 +31,10 @@ log = logging.getLogger(__name__)
 ASSET = Path(__file__).resolve().parents[1] / "assets" / "registration" / "template_facemesh_landmarks.npz"
 COMPONENT = "template_facemesh_landmarks"
 # A FaceMesh point this far from the template's own definition of it is not anchored to a surface
-# feature on these renders (41 of 468 points: 15 of the face oval, mostly on the left temple where
-# the template's detection is 11-20 mm off, plus cheek and forehead points). On the benchmark
-# scans the same points were the worst detected (12-13 mm), so registration leaves them out.
+# feature on these renders (19 of 468 points with the symmetric detector lights, mostly on the
+# face oval; 41 with the renderer's one-sided key light, which misplaced the dim temple by
+# 11-20 mm). On the benchmark scans such points were the worst detected (12-13 mm), so
+# registration leaves them out.
 RELIABLE_OFFSET_M = 0.010
 
 
