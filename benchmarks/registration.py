@@ -30,6 +30,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from sphear_core.landmarks.multiview import LANDMARK_LIGHTS  # noqa: E402
 from sphear_core.ops.proximity import ExactSurfaceProjector as SurfaceProjector  # noqa: E402
 from sphear_core.registration import baselines  # noqa: E402
 from sphear_core.registration.synthetic import make_target  # noqa: E402
@@ -189,8 +190,6 @@ def _run_target(template, ict, idx, variant, expression, args, name: str, out: P
         else:
             face, bary = template.landmarks478
     t_lm = time.time() - t0
-    from sphear_core.landmarks.multiview import LANDMARK_LIGHTS
-
     lm_info["lights"] = LANDMARK_LIGHTS
     # the ground truth of the landmarks the template side uses (defined, or as FaceMesh sees them)
     lm_gt = gt_landmarks(template, tgt, face, bary)

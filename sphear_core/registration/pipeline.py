@@ -265,7 +265,9 @@ def _mm(d: np.ndarray) -> dict:
 def project_registration(template, vertices, scan_V, scan_F, **options):
     """Skin vertices of a registration (V_skin, 3) with the outer skin projected onto the scan
     (:func:`.projection.project_onto_scan`, ``options`` passed on) and the sockets and neck cap
-    following by the harmonic extension. Returns ``(vertices (V_skin, 3), ProjectionReport)``."""
+    following by the harmonic extension. Returns ``(vertices (V_skin, 3), ProjectionReport)``.
+    For a registration made with ``project="none"``; :func:`register` does the same inline, on
+    the outer skin before its one extension into the sockets."""
     from sphear_core.registration.prior import extend_into_sockets, outer_skin
 
     ids, F_outer = outer_skin(template)
@@ -357,9 +359,8 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
     emb = trainer.result()
     emb.info["scan_to_template_similarity"] = sim.to_dict()
     R_outer = sim.invert(emb.register(Vt[: len(outer_ids)].astype(np.float32)).astype(np.float64))
-    R = extend_into_sockets(tpl, outer_ids, R_outer)
     skin_F = tpl.faces[tpl.skin_faces]
-    outer_F = Ft[np.all(Ft < len(outer_ids), axis=1)]
+    outer_F = Ft[np.all(Ft < len(outer_ids), axis=1)]  # the outer skin's faces (the same as outer_skin's)
     s2t_points = V[rng.choice(len(V), size=min(len(V), 20000), replace=False)]
     fit = {}
     proj_report = None
@@ -367,8 +368,8 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
         # the embedding's own surface fit, then the projection's
         fit["embedding_template_to_scan_mm"] = _mm(_surface_distance(V, F, R_outer))
         fit["embedding_scan_to_template_mm"] = _mm(_surface_distance(R_outer, outer_F, s2t_points))
-        R, proj_report = project_registration(tpl, R, V, F)
-        R_outer = R[outer_ids]
+        R_outer, proj_report = project_onto_scan(R_outer, outer_F, V, F)
+    R = extend_into_sockets(tpl, outer_ids, R_outer)
     d_t2s = _surface_distance(V, F, R_outer)
     d_s2t = _surface_distance(R_outer, outer_F, s2t_points)
     metrics = {

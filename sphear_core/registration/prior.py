@@ -75,9 +75,7 @@ def template_surface(template):
 def extend_into_sockets(template, outer_ids: np.ndarray, outer_positions: np.ndarray) -> np.ndarray:
     """All skin vertices (V_skin, 3): the outer skin as given, the sockets and neck cap by a harmonic
     extension of the outer skin's displacement (cotangent Laplacian on the template skin)."""
-    from scipy.sparse.linalg import spsolve
-
-    from sphear_core.template.rig import cotangent_laplacian
+    from sphear_core.template.rig import cotangent_laplacian, harmonic_fill
 
     skin_F = template.faces[template.skin_faces]
     n = int(skin_F.max()) + 1
@@ -89,9 +87,7 @@ def extend_into_sockets(template, outer_ids: np.ndarray, outer_positions: np.nda
     D[outer_ids] = np.asarray(outer_positions, np.float64) - V0[outer_ids]
     free = np.nonzero(~fixed)[0]
     if len(free):
-        A = L[free][:, free].tocsc()
-        rhs = -(L[free][:, np.nonzero(fixed)[0]] @ D[fixed])
-        D[free] = np.stack([spsolve(A, rhs[:, k]) for k in range(3)], 1)
+        D[free] = harmonic_fill(L, np.nonzero(fixed)[0], free, D[fixed])
     return V0 + D
 
 

@@ -91,11 +91,8 @@ def project_onto_scan(R, faces, scan_V, scan_F, *, max_distance: float = MAX_DIS
 def _project_once(R, F, used, proj, scan_n, border, max_distance, min_cos, signs):
     """One snap + harmonic-extension round, trying the scan normals times each of ``signs``;
     returns (moved R, snapped mask, extended ids, the sign that snapped most)."""
-    from scipy.sparse import identity
-    from scipy.sparse.linalg import spsolve
-
     from sphear_core.ops.topology import vertex_normals
-    from sphear_core.template.rig import cotangent_laplacian
+    from sphear_core.template.rig import cotangent_laplacian, harmonic_fill
 
     nrm = vertex_normals(R, F)
     best = None
@@ -111,8 +108,5 @@ def _project_once(R, F, used, proj, scan_n, border, max_distance, min_cos, signs
     if len(free) and ok.any():
         # harmonic extension (cotangent Laplacian on R), slightly damped so a region with no snapped
         # vertex nearby relaxes to no shift instead of being singular
-        L = cotangent_laplacian(R, F)
-        A = (L[free][:, free] + 1e-6 * identity(len(free), format="csr")).tocsc()
-        rhs = -(L[free][:, np.nonzero(ok)[0]] @ D[ok])
-        D[free] = np.stack([spsolve(A, rhs[:, k]) for k in range(3)], 1)
+        D[free] = harmonic_fill(cotangent_laplacian(R, F), np.nonzero(ok)[0], free, D[ok], damping=1e-6)
     return R + D, ok, free, sign

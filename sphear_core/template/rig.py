@@ -62,6 +62,22 @@ def cotangent_laplacian(V: np.ndarray, F: np.ndarray):
     return coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)).tocsr()
 
 
+def harmonic_fill(L, fixed: np.ndarray, free: np.ndarray, values: np.ndarray, damping: float = 0.0) -> np.ndarray:
+    """Values (len(free), D) at the ``free`` vertices that make ``L x = 0`` there, given ``values``
+    (len(fixed), D) at the ``fixed`` ones (index arrays; ``L`` a sparse Laplacian). ``damping`` > 0
+    adds ``damping * I`` to the free block, so a free region that touches no fixed vertex relaxes
+    to zero instead of leaving the system singular."""
+    from scipy.sparse import identity
+    from scipy.sparse.linalg import spsolve
+
+    A = L[free][:, free]
+    if damping:
+        A = A + damping * identity(len(free), format="csr")
+    A = A.tocsc()
+    rhs = -(L[free][:, fixed] @ values)
+    return np.stack([spsolve(A, rhs[:, k]) for k in range(rhs.shape[1])], 1)
+
+
 def harmonic_weights(V: np.ndarray, F: np.ndarray, constraint: np.ndarray, n_joints: int,
                      order: int = 2) -> np.ndarray:
     """Weights (V, n_joints): one-hot where ``constraint >= 0`` (a joint id), (bi)harmonic elsewhere.
