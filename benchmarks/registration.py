@@ -38,11 +38,13 @@ from sphear_core.template.sources import load_ict  # noqa: E402
 from sphear_core.template.template import load_template  # noqa: E402
 
 FACE_PARTS = ("face", "lips", "ear_left", "ear_right")
-METHODS = ("sr", "sr_proj", "procrustes", "nricp", "dt")
-LABELS = {"sr": "SR (ours)", "sr_proj": "SR + projection", "procrustes": "Procrustes", "nricp": "NR-ICP (amberg)",
-          "dt": "DT-style (sumner)"}
-# sr_proj is the SR result of the same run snapped onto the scan (register(project="scan")); it is
-# derived from a saved SR result, so it costs seconds, not a second registration
+METHODS = ("sr", "sr_proj", "sr_refine", "procrustes", "nricp", "dt")
+LABELS = {"sr": "SR (ours)", "sr_proj": "SR + projection", "sr_refine": "SR + ICP refine", "procrustes": "Procrustes",
+          "nricp": "NR-ICP (amberg)", "dt": "DT-style (sumner)"}
+# sr_proj is the SR result of the same run snapped onto the scan (register(project="scan")); sr_refine
+# is it refined by non-rigid ICP first (register()'s default). Both are derived from a saved
+# SR result, so they cost seconds, not a second registration
+DERIVED = ("sr_proj", "sr_refine")
 
 
 def evaluate(template, R, tgt, lm_scan_gt, P_scan) -> dict:
@@ -115,21 +117,23 @@ def run_target(template, ict, idx, variant, expression, args, cache: Path) -> di
     name = f"{variant}_{'expr' if expression else 'neutral'}_{idx:02d}"
     out = cache / f"{name}.json"
     done = json.loads(out.read_text()) if out.is_file() else None
-    # a finished target without sr_proj gets it from its saved SR result (targets from before the
-    # SR vertices were saved have none and keep their methods)
-    add_proj = (done is not None and "sr_proj" in args.methods and "sr_proj" not in done["methods"]
-                and (cache / f"{name}_sr.npy").is_file())
-    if done is not None and not add_proj or args.collect_only:
+    # a finished target without a derived method gets it from its saved SR result (targets from
+    # before the SR vertices were saved have none and keep their methods)
+    add = [m for m in DERIVED if done is not None and m in args.methods and m not in done["methods"]
+           and (cache / f"{name}_sr.npy").is_file()]
+    if done is not None and not add or args.collect_only:
         return done
     lock = cache / f"{name}.lock"
     if not _claim(lock):
         print(f"  {name}: being computed by another process, skipped here", flush=True)
         return None
     try:
-        if add_proj:
+        if add:
             tgt = _target(template, ict, idx, variant, expression, name)
             R = np.load(cache / f"{name}_sr.npy").astype(np.float64)
-            done["methods"]["sr_proj"] = _projected(template, R, tgt, done["methods"]["sr"])
+            for m in add:
+                done["methods"][m] = _derived(m, template, R, tgt, done["methods"]["sr"])
+                print(f"  {name} {m:10s} corr(face) {done['methods'][m]['corr_face_mean']:.3f} mm", flush=True)
             _write_json(out, done)
             return done
         return _run_target(template, ict, idx, variant, expression, args, name, out)
@@ -146,11 +150,24 @@ def _target(template, ict, idx, variant, expression, name):
                        expression=expression, variant=variant)
 
 
-def _projected(template, R_sr, tgt, sr_metrics: dict) -> dict:
-    """Metrics of the SR result projected onto the scan, as register(project="scan") does it."""
-    from sphear_core.registration.pipeline import project_registration
+def _derived(method: str, template, R_sr, tgt, sr_metrics: dict) -> dict:
+    """Metrics of the SR result projected onto the scan, as register(project="scan") does it
+    (sr_proj), or refined by non-rigid ICP and then projected, as
+    register() does it by default (sr_refine; its template frame is the SR
+    result's Procrustes fit to the template instead of register's landmark similarity)."""
+    from sphear_core.registration.baselines import landmark_procrustes
+    from sphear_core.registration.pipeline import REFINE_ITERATIONS, project_registration, refine_nricp
+    from sphear_core.registration.prior import outer_skin
 
     t0 = time.time()
+    R_sr = np.asarray(R_sr, np.float64)
+    if method == "sr_refine":
+        ids, _ = outer_skin(template)
+        rest = template.vertices.astype(np.float64)
+        sim = landmark_procrustes(R_sr[ids], rest[ids])
+        R_sr = R_sr.copy()
+        R_sr[: template.n_skin_vertices] = refine_nricp(template, ids, R_sr, tgt.vertices, tgt.faces, sim,
+                                                        iterations=REFINE_ITERATIONS)
     R, rep = project_registration(template, R_sr, tgt.vertices, tgt.faces)
     m = evaluate(template, R, tgt, None, None)
     for k in ("landmark_mean", "landmark_median", "landmark_per_point_mm"):
@@ -203,11 +220,12 @@ def _run_target(template, ict, idx, variant, expression, args, name: str, out: P
     ok[468:] = False
     Pm = np.where(ok[:, None], P, np.nan)
     for method in args.methods:
-        if method == "sr_proj":
+        if method in DERIVED:
             continue  # derived from sr below
         t0 = time.time()
         if method == "sr":
             reg = register(tgt.vertices, tgt.faces, landmarks=P, steps=args.steps, seed=seed, project="none",
+                           refine_iterations=0,
                            prior=None if args.no_prior else "default", w_def=args.w_def,
                            template_landmarks="facemesh" if args.landmarks == "auto"
                            and args.template_landmarks == "facemesh" else "defined")
@@ -224,8 +242,10 @@ def _run_target(template, ict, idx, variant, expression, args, name: str, out: P
         result["methods"][method] = m
         print(f"  {name} {method:10s} corr(face) {m['corr_face_mean']:.3f} mm  s2t {m['s2t_mean']:.3f} mm  "
               f"{dt:.0f} s", flush=True)
-        if method == "sr" and "sr_proj" in args.methods:
-            result["methods"]["sr_proj"] = _projected(template, R, tgt, m)
+        if method == "sr":
+            for d in DERIVED:
+                if d in args.methods:
+                    result["methods"][d] = _derived(d, template, R, tgt, m)
     _write_json(out, result)
     return result
 
@@ -290,8 +310,8 @@ def main(argv=None) -> int:
                     help="compute nothing: table, JSON and heat-maps from the targets already finished")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "registration"))
     args = ap.parse_args(argv)
-    if "sr_proj" in args.methods and "sr" not in args.methods and not args.collect_only:
-        ap.error("sr_proj is derived from sr: pass both")
+    if set(DERIVED) & set(args.methods) and "sr" not in args.methods and not args.collect_only:
+        ap.error("sr_proj and sr_refine are derived from sr: pass it too")
     if args.all_template_landmarks and "sr" in args.methods and not args.collect_only:
         ap.error("--all-template-landmarks applies to the baselines only (register() always leaves out the "
                  "unreliable template points); pass --methods without sr, or --collect-only")
@@ -352,13 +372,21 @@ def main(argv=None) -> int:
             }
             rows.append(summary[f"{variant}/{method}"])
     for variant in args.variants:
-        for ours in ("sr", "sr_proj"):
-            sr, nr = summary.get(f"{variant}/{ours}"), summary.get(f"{variant}/nricp")
-            if sr and nr:
-                ratio = {k: sr[k] / nr[k] for k in ("neutral_mean_mm", "expression_mean_mm")}
+        for ours in ("sr",) + DERIVED:
+            # on the targets that have both (a derived method may be missing on older targets)
+            both = [r for r in results if r["variant"] == variant and ours in r["methods"] and "nricp" in r["methods"]]
+            ratio = {}
+            for key, expr in (("neutral_mean_mm", False), ("expression_mean_mm", True)):
+                rs = [r for r in both if r["expression"] == expr]
+                if rs:
+                    ratio[key] = float(np.mean([r["methods"][ours]["corr_face_mean"] for r in rs])
+                                       / np.mean([r["methods"]["nricp"]["corr_face_mean"] for r in rs]))
+            if len(ratio) == 2:
+                ratio["n_targets"] = len(both)
                 summary[f"{variant}/{ours}_over_nricp"] = ratio
-                print(f"{variant}: {LABELS[ours]} / NR-ICP face correspondence: neutral {ratio['neutral_mean_mm']:.2f}, "
-                      f"expressions {ratio['expression_mean_mm']:.2f} (target <= 0.33)")
+                print(f"{variant}: {LABELS[ours]} / NR-ICP face correspondence on the {len(both)} targets with both: "
+                      f"neutral {ratio['neutral_mean_mm']:.2f}, expressions {ratio['expression_mean_mm']:.2f} "
+                      f"(target <= 0.33)")
     # the targets that have every method (sr_proj is missing on targets run before it existed)
     paired = [r for r in results if all(m in r["methods"] for m in args.methods)]
     if paired and len(paired) < len(results):
@@ -380,6 +408,8 @@ def main(argv=None) -> int:
     if "sr" in args.methods and any("sr" in r["methods"] for r in results):
         hm = heatmap(template, results, "sr", out / "heatmap_sr.png")
         summary["heatmap_sr_mean_mm"] = hm
+    if "sr_refine" in args.methods and any("sr_refine" in r["methods"] for r in results):
+        summary["heatmap_sr_refine_mean_mm"] = heatmap(template, results, "sr_refine", out / "heatmap_sr_refine.png")
     if "nricp" in args.methods and any("nricp" in r["methods"] for r in results):
         heatmap(template, results, "nricp", out / "heatmap_nricp.png")
     # per-landmark error of the automatic landmarks (the same for every method), by FaceMesh group

@@ -124,7 +124,8 @@ def cmd_register(args) -> int:
     scan = Path(args.scan)
     kw = dict(template=template, landmarks=args.landmarks, steps=args.steps, seed=args.seed, device=args.device,
               refine_landmarks="none" if args.no_refine else args.refine,
-              template_landmarks=args.template_landmarks, project=args.project)
+              template_landmarks=args.template_landmarks, project=args.project,
+              refine_iterations=args.refine_iterations)
     if scan.is_dir():
         n = sum(1 for p in scan.iterdir() if p.suffix.lower() in SCAN_SUFFIXES)
         print(f"registering {n} scans from {scan} into {args.out} (finished ones are skipped)")
@@ -202,6 +203,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--project", default="scan", choices=("scan", "none"),
                    help="snap the result onto the scan where it is within 2 mm (default), or keep the "
                         "embedding's surface as it is")
+    p.add_argument("--refine-iterations", type=int, default=12,
+                   help="rounds of non-rigid ICP from the registration before the projection (default 12; not "
+                        "in the paper: takes out the embedding's local folds and blur; 0 with --project none "
+                        "gives the paper's R = g(f(V_t, c_t), c_s))")
     p.set_defaults(func=cmd_register)
     for name, target, fn, text in (("data", "geometry", "make_data_main", "make a model's training data"),
                                    ("train", "geometry", "train_geometry_main", "train a model component"),

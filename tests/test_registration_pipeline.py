@@ -300,3 +300,39 @@ def test_register_refuses_an_unknown_projection(template):
     V, F = _ico()
     with pytest.raises(InputError, match="project"):
         register(V, F, template=template, landmarks=np.zeros((478, 3)), project="nearest", steps=1)
+
+
+def test_nricp_refinement_unfolds_a_registration_and_keeps_off_hole_rims(template):
+    """A registration folded over the nose slides back onto a scan of the template (moved by a
+    similarity) and its folds go; the vertices over a hole in the scan are not dragged to its rim."""
+    from sphear_core.registration.baselines import Similarity
+    from sphear_core.registration.pipeline import refine_nricp
+    from sphear_core.registration.prior import outer_skin
+    from sphear_core.registration.source_maps import folded_faces
+
+    ns = template.n_skin_vertices
+    rest = template.vertices[:ns].astype(np.float64)
+    F = template.faces[template.skin_faces]
+    ids, _ = outer_skin(template)
+    ang = np.radians(20.0)
+    rot = np.array([[np.cos(ang), 0, np.sin(ang)], [0, 1, 0], [-np.sin(ang), 0, np.cos(ang)]])
+    sim = Similarity(1 / 1.1, rot.T, np.zeros(3))  # scan -> template frame
+    scan = sim.invert(rest)  # the template itself, rotated 20 degrees and 10 % larger
+    tip = rest[np.argmax(np.where(np.abs(rest[:, 0]) < 0.01, rest[:, 2], -np.inf))]
+    near = np.linalg.norm(rest - tip, axis=1)
+    # push the vertices within 15 mm of the nose tip outward (in x, y) by up to 25 mm: the inner
+    # ones overtake the outer ones and the faces between turn over
+    radial = (rest - tip) * np.array([1.0, 1.0, 0.0])
+    radial /= np.maximum(np.linalg.norm(radial, axis=1, keepdims=True), 1e-9)
+    fold = rest + 0.025 * np.clip(1 - near / 0.015, 0, 1)[:, None] * radial
+    assert folded_faces(fold, rest, F, np.eye(4)).sum() > 20
+    hole = np.linalg.norm(rest - rest[ids[len(ids) // 2]], axis=1) < 0.008  # a hole on the scalp
+    G = F[~hole[F].any(1)]
+    out = refine_nricp(template, ids, sim.invert(fold), scan, G, sim, iterations=8)
+    back = sim.apply(out)
+    assert folded_faces(back, rest, F, np.eye(4)).sum() <= 2
+    err = np.linalg.norm(back - rest, axis=1)
+    assert err[near < 0.015].mean() < 0.25 * np.linalg.norm(fold - rest, axis=1)[near < 0.015].mean()
+    assert err[hole].max() < 1e-3  # over the hole: held by the smoothness, not pulled to the rim
+    with pytest.raises(InputError, match="refine_iterations"):
+        refine_nricp(template, ids, scan, scan, G, sim, iterations=-1)

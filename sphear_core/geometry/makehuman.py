@@ -44,6 +44,7 @@ __all__ = [
     "sample_macro",
     "makehuman_landmarks",
     "crude_template_map",
+    "makehuman_alignment",
     "head_alignment_vertices",
     "rigid_align",
 ]
@@ -337,6 +338,70 @@ def _similarity(a: np.ndarray, b: np.ndarray) -> tuple[float, np.ndarray, np.nda
     return s, R, mb - s * R @ ma
 
 
+def makehuman_alignment(template, mh) -> np.ndarray:
+    """(4, 4) similarity MakeHuman -> template frame from MakeHuman's eye, teeth and nose anchors
+    to the template's eye joints, teeth joints and nose tip."""
+    s, R, t = _anchor_similarity(template, mh)
+    align = np.eye(4)
+    align[:3, :3] = s * R
+    align[:3, 3] = t
+    return align
+
+
+def _anchor_similarity(template, mh):
+    lm = makehuman_landmarks(mh)
+    jn = list(template.joint_names)
+    skin = template.vertices[: template.n_skin_vertices].astype(np.float64)
+    nose_t = skin[np.argmax(np.where(np.abs(skin[:, 0]) < 0.01, skin[:, 2], -np.inf))]
+    src = np.stack([lm["eye_left"], lm["eye_right"], lm["teeth_upper"], lm["teeth_lower"], lm["nose_tip"]])
+    dst = np.stack([template.joint_positions[jn.index("eye_left")], template.joint_positions[jn.index("eye_right")],
+                    template.joint_positions[jn.index("teeth_upper")],
+                    template.joint_positions[jn.index("teeth_lower")], nose_t])
+    return _similarity(src, dst)
+
+
+def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: int = 12,
+                 stiffness=(30.0, 1.0), exclude_faces: np.ndarray | None = None) -> np.ndarray:
+    """Non-rigid ICP of the template skin ``x`` (Vs, 3) onto a surface (``proj``: a surface
+    projector, in the template frame), its vertices ``ids`` pulled to their closest points.
+
+    Each iteration takes normal-compatible, distance-gated closest points and solves
+    ``min sum_v w_v |x_v - c_v|^2 + lam |L (x - x_rest)|^2`` (uniform Laplacian of the template
+    skin, so the template's own detail is the prior) with ``lam`` decaying from ``stiffness[0]``
+    to ``stiffness[1]``, plus a weak pull to the previous iterate. ``exclude_faces`` (bool per
+    face of ``proj``): closest points on those faces do not pull (a scan's hole borders).
+    Returns the deformed skin.
+    """
+    from scipy.sparse import diags
+    from scipy.sparse.linalg import factorized
+
+    from sphear_core.geometry.data import skin_adjacency
+    from sphear_core.ops.topology import vertex_normals
+
+    faces = template.faces[template.skin_faces]
+    n = template.n_skin_vertices
+    A = skin_adjacency(faces, n)
+    deg = np.asarray(A.sum(1)).ravel()
+    L = (diags(deg) - A).tocsr()
+    x0 = template.vertices[:n].astype(np.float64)
+    for it in range(iterations):
+        lam = stiffness[0] * (stiffness[1] / stiffness[0]) ** (it / max(iterations - 1, 1))
+        nrm = vertex_normals(x, faces)
+        cp, f, _, dist = proj.project(x[ids], nrm[ids], min_cos=0.2)
+        gate = dist < max(0.02, 3.0 * np.median(dist))
+        if exclude_faces is not None:
+            gate &= ~exclude_faces[f]
+        w = np.zeros(n)
+        w[ids[gate]] = 1.0
+        target = x.copy()
+        target[ids] = cp
+        M = (diags(w + 1e-3) + lam * (L.T @ L)).tocsc()
+        solve = factorized(M)
+        rhs = w[:, None] * target + 1e-3 * x + lam * (L.T @ (L @ x0))
+        x = np.stack([solve(rhs[:, k]) for k in range(3)], 1)
+    return x
+
+
 def crude_template_map(template, mh, *, iterations: int = 12, stiffness=(30.0, 1.0)):
     """A stand-in template -> MakeHuman correspondence until the spherical registration lands.
 
@@ -353,26 +418,16 @@ def crude_template_map(template, mh, *, iterations: int = 12, stiffness=(30.0, 1
     Returns a :class:`~sphear_core.geometry.data.SourceMap` whose ``alignment`` is the similarity
     MakeHuman -> template.
     """
-    from scipy.sparse import diags
-    from scipy.sparse.linalg import factorized
-
-    from sphear_core.geometry.data import SourceMap, skin_adjacency
+    from sphear_core.geometry.data import SourceMap
     from sphear_core.ops.proximity import ExactSurfaceProjector as SurfaceProjector
     from sphear_core.ops.topology import vertex_normals
     from sphear_core.template.parts import OUTER_SKIN_PARTS
 
-    lm = makehuman_landmarks(mh)
-    jn = list(template.joint_names)
-    skin = template.vertices[: template.n_skin_vertices].astype(np.float64)
-    nose_t = skin[np.argmax(np.where(np.abs(skin[:, 0]) < 0.01, skin[:, 2], -np.inf))]
-    src = np.stack([lm["eye_left"], lm["eye_right"], lm["teeth_upper"], lm["teeth_lower"], lm["nose_tip"]])
-    dst = np.stack([template.joint_positions[jn.index("eye_left")], template.joint_positions[jn.index("eye_right")],
-                    template.joint_positions[jn.index("teeth_upper")],
-                    template.joint_positions[jn.index("teeth_lower")], nose_t])
-    s, R, t = _similarity(src, dst)
+    s, R, t = _anchor_similarity(template, mh)
     align = np.eye(4)
     align[:3, :3] = s * R
     align[:3, 3] = t
+    skin = template.vertices[: template.n_skin_vertices].astype(np.float64)
 
     groups = {n: i for i, n in enumerate(mh.group_names)}
     body_tris = np.nonzero(mh.triangle_group == groups["body"])[0]
@@ -382,26 +437,7 @@ def crude_template_map(template, mh, *, iterations: int = 12, stiffness=(30.0, 1
     outer = template.part_vertices(*OUTER_SKIN_PARTS)
     outer = outer[outer < template.n_skin_vertices]
     faces = template.faces[template.skin_faces]
-    n = template.n_skin_vertices
-    A = skin_adjacency(faces, n)
-    deg = np.asarray(A.sum(1)).ravel()
-    L = (diags(deg) - A).tocsr()
-    x0 = skin.copy()
-    x = skin.copy()
-    for it in range(iterations):
-        lam = stiffness[0] * (stiffness[1] / stiffness[0]) ** (it / max(iterations - 1, 1))
-        nrm = vertex_normals(x, faces)
-        cp, _, _, dist = proj.project(x[outer], nrm[outer], min_cos=0.2)
-        gate = dist < max(0.02, 3.0 * np.median(dist))
-        w = np.zeros(n)
-        w[outer[gate]] = 1.0
-        target = x.copy()
-        target[outer] = cp
-        # min sum_v w_v |x_v - c_v|^2 + lam |L (x - x0)|^2, plus a weak pull to the previous iterate
-        M = (diags(w + 1e-3) + lam * (L.T @ L)).tocsc()
-        solve = factorized(M)
-        rhs = w[:, None] * target + 1e-3 * x + lam * (L.T @ (L @ x0))
-        x = np.stack([solve(rhs[:, k]) for k in range(3)], 1)
+    x = nricp_deform(template, proj, skin.copy(), outer, iterations=iterations, stiffness=stiffness)
     nrm = vertex_normals(x, faces)
     _, f, bary, dist = proj.project(x[outer], nrm[outer], min_cos=0.0)
     log.info("crude MakeHuman map: similarity scale %.3f; deformed outer skin to MakeHuman skin: mean %.2f mm, "

@@ -6,7 +6,9 @@
 Steps: check and clean the scan (units, NaNs, components), find its 478 FaceMesh landmarks
 (16 rendered views, detection, robust triangulation, then the surface-constrained refinement
 through the scan's own sphere embedding), learn the joint template/scan embedding, and decode
-the template's skin vertices with the scan's code: R = g(f(V_t, c_t), c_s).
+the template's skin vertices with the scan's code: R = g(f(V_t, c_t), c_s). Then (not in the
+paper, both on by default) a few rounds of non-rigid ICP from R take out the embedding's local
+folds and blur, and the outer skin is snapped onto the scan where it is within 2 mm.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from sphear_core.registration.projection import PROJECT_MODES, project_onto_scan
 log = logging.getLogger(__name__)
 
 MIN_LANDMARKS = 100  # of the 468 skin landmarks
+REFINE_ITERATIONS = 12  # non-rigid ICP rounds after the embedding (register's default; see refine_nricp)
 MAX_TRAIN_FACES = 2_000_000  # larger scans are subsampled to a point set for training
 HEAD_SIZE_M = (0.12, 0.8)  # plausible bounding-box diagonal of a head scan in metres
 # Weight of the deformation-smoothness term (train.py, not in the paper; w_def=0 is the paper's
@@ -280,7 +283,8 @@ def project_registration(template, vertices, scan_V, scan_F, **options):
 
 def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10000, seed: int = 0,
              device="cpu", refine_landmarks="snap", template_landmarks="auto", prior="default",
-             project="scan", progress_callback=None, name: str = "scan", **train_options) -> Registration:
+             project="scan", refine_iterations: int = REFINE_ITERATIONS, progress_callback=None, name: str = "scan",
+             **train_options) -> Registration:
     """Register the template's skin to a scan.
 
     ``landmarks``: "auto" or a (478, 3) array in the scan's units (NaN = missing).
@@ -295,6 +299,12 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
     ``project``: "scan" (default) snaps the registered outer skin onto the scan where it is within
     2 mm (:func:`.projection.project_onto_scan`, not in the paper); "none" keeps the embedding's
     R = g(f(V_t, c_t), c_s) as it is. Either way ``metrics`` reports the embedding's own fit too.
+    ``refine_iterations`` (default 12; not in the paper) rounds of non-rigid ICP
+    (:func:`refine_nricp`) run from the registration before the projection: the embedding gives
+    the global correspondence, the ICP takes out its local folds and blur. On the benchmark's
+    ICT targets this lowers the face correspondence error from ~3.5 to ~2.7 mm and
+    scan-to-template from ~0.5 to ~0.1 mm. ``refine_iterations=0, project="none"`` gives the
+    paper's ``R = g(f(V_t, c_t), c_s)`` unchanged.
     """
     from dataclasses import replace
 
@@ -364,10 +374,14 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
     s2t_points = V[rng.choice(len(V), size=min(len(V), 20000), replace=False)]
     fit = {}
     proj_report = None
-    if project == "scan":
-        # the embedding's own surface fit, then the projection's
+    if project == "scan" or refine_iterations:
+        # the embedding's own surface fit, then the refinement's / projection's
         fit["embedding_template_to_scan_mm"] = _mm(_surface_distance(V, F, R_outer))
         fit["embedding_scan_to_template_mm"] = _mm(_surface_distance(R_outer, outer_F, s2t_points))
+    if refine_iterations:
+        R_outer = refine_nricp(tpl, outer_ids, extend_into_sockets(tpl, outer_ids, R_outer), V, F, sim,
+                               iterations=refine_iterations)[outer_ids]
+    if project == "scan":
         R_outer, proj_report = project_onto_scan(R_outer, outer_F, V, F)
     R = extend_into_sockets(tpl, outer_ids, R_outer)
     d_t2s = _surface_distance(V, F, R_outer)
@@ -378,10 +392,32 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
         "landmarks": {**lm_info, "used": int(use.sum())},
         "template_to_scan_mm": _mm(d_t2s), "scan_to_template_mm": _mm(d_s2t), **fit,
         "projection": proj_report.to_dict() if proj_report is not None else None,
+        "refine_iterations": int(refine_iterations),
         "scan_report": {k: v for k, v in rep.__dict__.items()},
         "template_hash": tpl.hash,
     }
     return Registration(R, skin_F, P, Pt_all, emb, metrics, V, F, rep, sim)
+
+
+def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int = 12) -> np.ndarray:
+    """Non-rigid ICP of a registration ``R`` (template vertices in scan coordinates) onto the scan.
+
+    In the template frame (``sim``: scan -> template), the outer skin ``outer_ids`` is pulled to
+    its closest scan points, not to faces on a hole's border, against the template's own shape
+    as the smoothness prior (:func:`sphear_core.geometry.makehuman.nricp_deform`, the stiffness
+    decaying 30 -> 1). Returns the refined skin vertices in scan coordinates.
+    """
+    from sphear_core.geometry.makehuman import nricp_deform
+    from sphear_core.ops.proximity import ExactSurfaceProjector
+    from sphear_core.registration.projection import _border_faces
+
+    ns = template.n_skin_vertices
+    if iterations < 0:
+        raise InputError(f"refine_iterations must be >= 0, got {iterations}")
+    proj = ExactSurfaceProjector(sim.apply(scan_V), scan_F)
+    x = nricp_deform(template, proj, sim.apply(np.asarray(R, np.float64)[:ns]), np.asarray(outer_ids),
+                     iterations=iterations, exclude_faces=_border_faces(scan_F, len(scan_V)))
+    return sim.invert(x)
 
 
 def register_file(scan_path, out_dir, **kw) -> Registration:
