@@ -18,6 +18,10 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
+# the template -> MakeHuman hm08 map from the spherical registration
+# (python -m sphear_core.registration.source_maps --out sphear_core/assets/geometry/maps)
+DEFAULT_MH_MAP = Path(__file__).resolve().parents[1] / "assets" / "geometry" / "maps" / "makehuman_map.npz"
+
 
 def _setup_logging(verbose: bool) -> None:
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
@@ -40,8 +44,11 @@ def make_data_main(argv=None) -> int:
     p.add_argument("--shared", default=None, help="open source data folder (default ../shared/data)")
     p.add_argument("--template", default=None)
     p.add_argument("--ict-map", default=None, help="template->ICT SourceMap file (default: the template's own skin map)")
-    p.add_argument("--mh-map", default=None, help="template->MakeHuman SourceMap file (default: a crude stand-in map, "
-                                                  "computed and saved beside the dataset)")
+    p.add_argument("--mh-map", default=None,
+                   help="template->MakeHuman SourceMap file, or 'nricp' for the landmark + NR-ICP stand-in "
+                        "(geometry.makehuman.crude_template_map); default: the committed spherical-registration map "
+                        "(sphear_core/assets/geometry/maps/makehuman_map.npz). The map used is saved beside the "
+                        "dataset, and a resumed run keeps using that copy")
     p.add_argument("--n-ict", type=int, default=1000)
     p.add_argument("--n-makehuman", type=int, default=700)
     p.add_argument("--n-mixed", type=int, default=300)
@@ -66,13 +73,17 @@ def make_data_main(argv=None) -> int:
         mh = load_makehuman(a.shared)
         out = Path(a.out)
         out.mkdir(parents=True, exist_ok=True)
-        if a.mh_map:
-            mh_map = SourceMap.load(a.mh_map, t.hash)
-        elif (out / "makehuman_map.npz").is_file():
-            mh_map = SourceMap.load(out / "makehuman_map.npz", t.hash)
+        saved = out / "makehuman_map.npz"
+        if saved.is_file():
+            if a.mh_map:
+                log.warning("%s exists (the map this dataset was started with); --mh-map %s is ignored", saved, a.mh_map)
+            mh_map = SourceMap.load(saved, t.hash)
         else:
-            mh_map = crude_template_map(t, mh)
-            mh_map.save(out / "makehuman_map.npz", t.hash)
+            if a.mh_map == "nricp":
+                mh_map = crude_template_map(t, mh)
+            else:
+                mh_map = SourceMap.load(a.mh_map or DEFAULT_MH_MAP, t.hash)
+            mh_map.save(saved, t.hash)
     cfg = GenerationConfig(n_ict=a.n_ict, n_makehuman=a.n_makehuman, n_mixed=a.n_mixed,
                            expressions_per_identity=a.expressions, test_fraction=a.test_fraction, seed=a.seed)
     bar = tqdm(total=cfg.n_ict + cfg.n_makehuman + cfg.n_mixed, desc="identities", unit="id")

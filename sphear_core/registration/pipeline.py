@@ -404,11 +404,11 @@ def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int
 
     In the template frame (``sim``: scan -> template), the outer skin ``outer_ids`` is pulled to
     its closest scan points, not to faces on a hole's border, against the template's own shape
-    as the smoothness prior (:func:`sphear_core.geometry.makehuman.nricp_deform`, the stiffness
+    as the smoothness prior (:func:`sphear_core.registration.nricp.nricp_deform`, the stiffness
     decaying 30 -> 1). Returns the refined skin vertices in scan coordinates.
     """
-    from sphear_core.geometry.makehuman import nricp_deform
     from sphear_core.ops.proximity import ExactSurfaceProjector
+    from sphear_core.registration.nricp import nricp_deform
     from sphear_core.registration.projection import _border_faces
 
     ns = template.n_skin_vertices

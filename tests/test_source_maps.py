@@ -1,0 +1,117 @@
+"""The template -> source maps of G's training data: fold detection and pruning, the MakeHuman scan, the committed maps."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sphear_core.registration.source_maps import _map_points, folded_faces, prune_folds
+
+
+@pytest.fixture(scope="module")
+def mh(shared_data):
+    from sphear_core.template.sources import load_makehuman
+
+    return load_makehuman(shared_data)
+
+
+def grid(n: int = 8):
+    """A flat (n x n) vertex grid in the z = 0 plane, normals +z, and its triangles."""
+    x, y = np.meshgrid(np.linspace(0, 0.07, n), np.linspace(0, 0.07, n))
+    V = np.c_[x.ravel(), y.ravel(), np.zeros(n * n)]
+    i = np.arange(n * n).reshape(n, n)
+    a, b, c, d = i[:-1, :-1].ravel(), i[:-1, 1:].ravel(), i[1:, :-1].ravel(), i[1:, 1:].ravel()
+    F = np.r_[np.c_[a, b, d], np.c_[a, d, c]]
+    return V, F
+
+
+def identity_map(V, F):
+    """Each vertex mapped onto a triangle of the same grid that has it as a corner (bary one-hot)."""
+    tri = np.empty(len(V), np.int64)
+    bary = np.zeros((len(V), 3))
+    for f, face in enumerate(F):
+        for k, v in enumerate(face):
+            tri[v], bary[v] = f, np.eye(3)[k]
+    return tri, bary
+
+
+def test_a_fold_is_found_and_unmapped_with_a_ring_around_it():
+    V, F = grid()
+    tri, bary = identity_map(V, F)
+    align = np.eye(4)
+    assert not folded_faces(_map_points(tri, bary, V, F), V, F, align).any()
+    # carry vertex 27 (an interior one) two cells over: the faces around it turn over
+    v = 27
+    target = np.nonzero((F == v + 2).any(1))[0][0]
+    tri[v], bary[v] = target, np.eye(3)[list(F[target]).index(v + 2)]
+    bad = folded_faces(_map_points(tri, bary, V, F), V, F, align)
+    assert bad.any() and np.isin(v, F[bad])
+    n_bad, n_pruned = prune_folds(tri, bary, V, F, V, F, align, rings=1)
+    assert n_bad == bad.sum()
+    ring = np.unique(F[np.isin(F, F[bad]).any(1)])
+    assert set(np.nonzero(tri < 0)[0]) == set(ring) and n_pruned == len(ring)
+    assert not folded_faces(_map_points(tri, bary, V, F), V, F, align).any()
+
+
+def test_a_collapsed_face_counts_and_a_similarity_does_not():
+    V, F = grid()
+    tri, bary = identity_map(V, F)
+    align = np.eye(4)
+    align[:3, :3] = 2.0 * np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1]])  # source = template rotated, scaled x2
+    align[:3, 3] = (0.1, 0.2, 0.3)
+    P = (V - align[:3, 3]) @ np.linalg.inv(align[:3, :3]).T  # the template's grid in source coordinates
+    assert not folded_faces(P, V, F, align).any()
+    P2 = P.copy()
+    f = F[10]
+    P2[f[2]] = 0.999 * P2[f[0]] + 0.001 * P2[f[1]]  # face 10 nearly a segment
+    assert folded_faces(P2, V, F, align)[10]
+    P3 = P.copy()
+    P3[5] = np.nan  # unmapped: never reported
+    assert not folded_faces(P3, V, F, align).any()
+
+
+def test_makehuman_scan_is_cut_at_the_template_neck_and_closed(template, mh):
+    from sphear_core.geometry.makehuman import makehuman_alignment
+    from sphear_core.ops.topology import boundary_loops
+    from sphear_core.registration.source_maps import mh_scan
+
+    V0, F0 = mh_scan(mh)
+    V, F = mh_scan(mh, template)
+    assert len(V) < len(V0) and not boundary_loops(F)
+    align = makehuman_alignment(template, mh)
+    cap = template.vertices[template.part_vertices("neck_cap")].astype(np.float64)
+    c = cap.mean(0)
+    n = np.linalg.svd(cap - c)[2][2]
+    n = n if n @ (template.vertices.mean(0) - c) > 0 else -n
+    X = V @ align[:3, :3].T + align[:3, 3]
+    X0 = V0 @ align[:3, :3].T + align[:3, 3]
+    # every kept vertex lies above the cap's plane (the fans that close the cut too: loop centroids)
+    assert ((X - c) @ n > 0).all() and ((X0 - c) @ n < 0).any()
+
+
+def test_committed_makehuman_map_is_the_spherical_registration_and_has_no_folds(template, mh):
+    from sphear_core.geometry.cli import DEFAULT_MH_MAP
+    from sphear_core.geometry.data import SourceMap
+
+    m = SourceMap.load(DEFAULT_MH_MAP, template.hash)
+    assert m.source_name == "makehuman_hm08"
+    ns = template.n_skin_vertices
+    assert (m.triangle[:ns] >= 0).mean() > 0.7
+    P = _map_points(m.triangle[:ns], m.bary[:ns], np.asarray(mh.vertices, np.float64), mh.triangles)
+    rest = template.vertices[:ns].astype(np.float64)
+    assert not folded_faces(P, rest, template.faces[template.skin_faces], m.alignment).any()
+
+
+def test_data_cli_uses_the_committed_map_and_keeps_its_copy_on_resume(tmp_path, shared_data, caplog):
+    from sphear_core.geometry.cli import DEFAULT_MH_MAP, make_data_main
+
+    out = tmp_path / "data"
+    args = ["--out", str(out), "--shared", str(shared_data), "--n-ict", "1", "--n-makehuman", "2", "--n-mixed", "0",
+            "--expressions", "1"]
+    assert make_data_main(args) == 0
+    saved = out / "makehuman_map.npz"
+    assert saved.read_bytes() == DEFAULT_MH_MAP.read_bytes()
+    with caplog.at_level("WARNING"):
+        assert make_data_main(args + ["--mh-map", "nricp"]) == 0  # resumed: the dataset's own map stays
+    assert saved.read_bytes() == DEFAULT_MH_MAP.read_bytes()
+    assert "is ignored" in caplog.text
