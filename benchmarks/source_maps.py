@@ -37,21 +37,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from sphear_core.geometry.data import SourceMap  # noqa: E402
 from sphear_core.io.png import write_png  # noqa: E402
 from sphear_core.landmarks.template_facemesh import template_facemesh_landmarks  # noqa: E402
-from sphear_core.registration.source_maps import folded_faces  # noqa: E402
+from sphear_core.registration.source_maps import folded_faces, map_points  # noqa: E402
 from sphear_core.render.camera import look_at  # noqa: E402
 from sphear_core.render.shade import contact_sheet, draw_points, shade  # noqa: E402
 from sphear_core.template.sources import load_ict, load_makehuman  # noqa: E402
 from sphear_core.template.template import default_template  # noqa: E402
 
 FACE_PARTS = ("face", "lips", "ear_left", "ear_right")
-
-
-def mapped_points(smap: SourceMap, V: np.ndarray, T: np.ndarray) -> np.ndarray:
-    """(N, 3) positions of the template vertices on the source, NaN where unmapped."""
-    ok = smap.triangle >= 0
-    out = np.full((len(smap.triangle), 3), np.nan)
-    out[ok] = np.einsum("vk,vkd->vd", smap.bary[ok], V[T[smap.triangle[ok]]])
-    return out
 
 
 def landmarks_through(tpl, lm, P: np.ndarray) -> np.ndarray:
@@ -151,7 +143,7 @@ def main(argv=None) -> int:
         else:  # e.g. the committed maps folder (sphear_core/assets/geometry/maps): no registration kept
             print(f"{det_path}: missing, no landmark comparison for {name}")  # noqa: T201
             detected = np.full((478, 3), np.nan)
-        P_sr, P_ref = mapped_points(sr, V, T)[:ns], mapped_points(ref, V, T)[:ns]
+        P_sr, P_ref = (map_points(m.triangle[:ns], m.bary[:ns], V, T) for m in (sr, ref))
         diff = np.linalg.norm(P_sr - P_ref, axis=1) * 1e3
         entry = {"compared_with": ref_label, "sr_vs_reference_mm": stats(diff),
                  "sr_vs_reference_face_mm": stats(diff[face_ids]),

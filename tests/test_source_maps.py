@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sphear_core.registration.source_maps import _map_points, folded_faces, prune_folds
+from sphear_core.registration.source_maps import folded_faces, map_points, prune_folds
 
 
 @pytest.fixture(scope="module")
@@ -39,18 +39,18 @@ def test_a_fold_is_found_and_unmapped_with_a_ring_around_it():
     V, F = grid()
     tri, bary = identity_map(V, F)
     align = np.eye(4)
-    assert not folded_faces(_map_points(tri, bary, V, F), V, F, align).any()
+    assert not folded_faces(map_points(tri, bary, V, F), V, F, align).any()
     # carry vertex 27 (an interior one) two cells over: the faces around it turn over
     v = 27
     target = np.nonzero((F == v + 2).any(1))[0][0]
     tri[v], bary[v] = target, np.eye(3)[list(F[target]).index(v + 2)]
-    bad = folded_faces(_map_points(tri, bary, V, F), V, F, align)
+    bad = folded_faces(map_points(tri, bary, V, F), V, F, align)
     assert bad.any() and np.isin(v, F[bad])
     n_bad, n_pruned = prune_folds(tri, bary, V, F, V, F, align, rings=1)
     assert n_bad == bad.sum()
     ring = np.unique(F[np.isin(F, F[bad]).any(1)])
     assert set(np.nonzero(tri < 0)[0]) == set(ring) and n_pruned == len(ring)
-    assert not folded_faces(_map_points(tri, bary, V, F), V, F, align).any()
+    assert not folded_faces(map_points(tri, bary, V, F), V, F, align).any()
 
 
 def test_a_collapsed_face_counts_and_a_similarity_does_not():
@@ -97,7 +97,7 @@ def test_committed_makehuman_map_is_the_spherical_registration_and_has_no_folds(
     assert m.source_name == "makehuman_hm08"
     ns = template.n_skin_vertices
     assert (m.triangle[:ns] >= 0).mean() > 0.7
-    P = _map_points(m.triangle[:ns], m.bary[:ns], np.asarray(mh.vertices, np.float64), mh.triangles)
+    P = map_points(m.triangle[:ns], m.bary[:ns], np.asarray(mh.vertices, np.float64), mh.triangles)
     rest = template.vertices[:ns].astype(np.float64)
     assert not folded_faces(P, rest, template.faces[template.skin_faces], m.alignment).any()
 

@@ -341,11 +341,14 @@ def _similarity(a: np.ndarray, b: np.ndarray) -> tuple[float, np.ndarray, np.nda
 def makehuman_alignment(template, mh) -> np.ndarray:
     """(4, 4) similarity MakeHuman -> template frame from MakeHuman's eye, teeth and nose anchors
     to the template's eye joints, teeth joints and nose tip."""
-    s, R, t = _anchor_similarity(template, mh)
-    align = np.eye(4)
-    align[:3, :3] = s * R
-    align[:3, 3] = t
-    return align
+    return _as_matrix(*_anchor_similarity(template, mh))
+
+
+def _as_matrix(s: float, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    M = np.eye(4)
+    M[:3, :3] = s * R
+    M[:3, 3] = t
+    return M
 
 
 def _anchor_similarity(template, mh):
@@ -361,7 +364,8 @@ def _anchor_similarity(template, mh):
 
 
 def crude_template_map(template, mh, *, iterations: int = 12, stiffness=(30.0, 1.0)):
-    """A stand-in template -> MakeHuman correspondence until the spherical registration lands.
+    """The older landmark + NR-ICP template -> MakeHuman map (``sphear data geometry --mh-map nricp``;
+    the default data use the spherical registration's map, :mod:`sphear_core.registration.source_maps`).
 
     1. A similarity from MakeHuman's eye/teeth/nose anchors to the template's eye joints, teeth
        joints and nose tip brings MakeHuman into the template frame.
@@ -382,9 +386,7 @@ def crude_template_map(template, mh, *, iterations: int = 12, stiffness=(30.0, 1
     from sphear_core.template.parts import OUTER_SKIN_PARTS
 
     s, R, t = _anchor_similarity(template, mh)
-    align = np.eye(4)
-    align[:3, :3] = s * R
-    align[:3, 3] = t
+    align = _as_matrix(s, R, t)
     skin = template.vertices[: template.n_skin_vertices].astype(np.float64)
 
     groups = {n: i for i, n in enumerate(mh.group_names)}

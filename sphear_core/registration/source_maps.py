@@ -114,7 +114,7 @@ def prune_folds(tri: np.ndarray, bary: np.ndarray, SV: np.ndarray, ST: np.ndarra
     around a region plus a harmonic extension). Returns (folded faces, vertices unmapped).
     """
     n = len(rest)
-    bad = folded_faces(_map_points(tri[:n], bary[:n], SV, ST), rest, faces, align)
+    bad = folded_faces(map_points(tri[:n], bary[:n], SV, ST), rest, faces, align)
     sel = np.zeros(n, bool)
     sel[faces[bad].ravel()] = True
     for _ in range(rings):
@@ -133,7 +133,8 @@ def _alignment_matrix(sim) -> np.ndarray:
     return M
 
 
-def _map_points(tri, bary, V, T):
+def map_points(tri, bary, V, T):
+    """(N, 3) points of a map (triangle ids (N,), -1 = unmapped; bary (N, 3)) on the mesh (V, T); NaN where unmapped."""
     ok = tri >= 0
     out = np.full((len(tri), 3), np.nan)
     out[ok] = np.einsum("vk,vkd->vd", bary[ok], V[T[tri[ok]]])
@@ -201,7 +202,7 @@ def build_maps(shared=None, *, steps: int = 6000, seed: int = 0, out: Path | Non
             t, b, d = project_map(R[ids], N[ids], SVt, ST[tris], tris)
             tri[ids], bary[ids], dist[ids] = t, b, d / scale
 
-        mapped = _map_points(tri[:n_skin], bary[:n_skin], SV, ST)
+        mapped = map_points(tri[:n_skin], bary[:n_skin], SV, ST)
         n_folded, n_pruned = prune_folds(tri, bary, SV, ST, rest, skin_F, align)
         log.info("%s map: %d folded or collapsed faces, %d vertices unmapped around them", name, n_folded, n_pruned)
         kept = tri[:n_skin] >= 0
@@ -213,7 +214,7 @@ def build_maps(shared=None, *, steps: int = 6000, seed: int = 0, out: Path | Non
 
             ref = crude_template_map(tpl, mh)
             ref_label = "NR-ICP stand-in map"
-        truth = _map_points(ref.triangle[:n_skin], ref.bary[:n_skin], SV, ST)
+        truth = map_points(ref.triangle[:n_skin], ref.bary[:n_skin], SV, ST)
         ok = np.isfinite(truth[:, 0]) & np.isfinite(mapped[:, 0])
         e = np.linalg.norm(mapped[ok] - truth[ok], axis=1) * 1e3
         face_ok = np.isin(np.nonzero(ok)[0], face_ids)
