@@ -302,7 +302,7 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
     ``refine_iterations`` (default 12; not in the paper) rounds of non-rigid ICP
     (:func:`refine_nricp`) run from the registration before the projection: the embedding gives
     the global correspondence, the ICP takes out its local folds and blur. On the benchmark's
-    ICT targets this lowers the face correspondence error from ~3.5 to ~2.7 mm and
+    clean ICT targets this lowers the face correspondence error from ~3.4 to ~2.6 mm and
     scan-to-template from ~0.5 to ~0.1 mm. ``refine_iterations=0, project="none"`` gives the
     paper's ``R = g(f(V_t, c_t), c_s)`` unchanged.
     """
