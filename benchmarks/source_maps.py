@@ -46,13 +46,6 @@ from sphear_core.template.template import default_template  # noqa: E402
 FACE_PARTS = ("face", "lips", "ear_left", "ear_right")
 
 
-def landmarks_through(tpl, lm, P: np.ndarray) -> np.ndarray:
-    """The template landmarks ``lm`` (SurfaceLandmarks) placed on the mapped template ``P``."""
-    F = tpl.faces[lm.face]
-    out = np.einsum("lk,lkd->ld", lm.bary, P[F])
-    return np.where(lm.valid[:, None], out, np.nan)
-
-
 def checker(n: int = 24, size: int = 768) -> np.ndarray:
     i = (np.arange(size) * n // size)
     c = (i[:, None] + i[None, :]) % 2
@@ -84,7 +77,7 @@ def render_map(tpl, P, detected, mapped_lm, frame, size=384):
     return views
 
 
-def source_frame(V, T, tpl, align):
+def source_frame(tpl, align):
     """Camera frame on the source: the template's up/forward carried by the inverse alignment."""
     A = align[:3, :3]
     Ainv = np.linalg.inv(A)
@@ -148,10 +141,10 @@ def main(argv=None) -> int:
         entry = {"compared_with": ref_label, "sr_vs_reference_mm": stats(diff),
                  "sr_vs_reference_face_mm": stats(diff[face_ids]),
                  "mapped": {"SR": int(sr.mapped[:ns].sum()), ref_label: int(ref.mapped[:ns].sum())}}
-        frame = source_frame(V, T, tpl, ref.alignment if name == "makehuman" else np.eye(4))
+        frame = source_frame(tpl, ref.alignment)  # the exact ICT map's is the identity
         rest = tpl.vertices[:ns].astype(np.float64)
         faces = tpl.faces[tpl.skin_faces]
-        mlm = {label: landmarks_through(tpl, lm_t, P) for label, P in (("SR", P_sr), (ref_label, P_ref))}
+        mlm = {label: lm_t.points(P, tpl.faces) for label, P in (("SR", P_sr), (ref_label, P_ref))}
         common = np.isfinite(detected[:468]).all(1) & np.isfinite(mlm["SR"][:468]).all(1) & \
             np.isfinite(mlm[ref_label][:468]).all(1)  # the same landmarks for both maps
         for label, P, smap in (("SR", P_sr, sr), (ref_label, P_ref, ref)):

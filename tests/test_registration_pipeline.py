@@ -336,3 +336,12 @@ def test_nricp_refinement_unfolds_a_registration_and_keeps_off_hole_rims(templat
     assert err[hole].max() < 1e-3  # over the hole: held by the smoothness, not pulled to the rim
     with pytest.raises(InputError, match="refine_iterations"):
         refine_nricp(template, ids, scan, scan, G, sim, iterations=-1)
+
+
+def test_register_refuses_bad_refine_iterations_before_training(template):
+    from sphear_core.registration.pipeline import register
+
+    V, F = _ico()
+    for bad in (-1, 2.5, True):
+        with pytest.raises(InputError, match="refine_iterations"):
+            register(V, F, template=template, landmarks=np.zeros((478, 3)), refine_iterations=bad, steps=1)

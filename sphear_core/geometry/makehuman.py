@@ -341,14 +341,9 @@ def _similarity(a: np.ndarray, b: np.ndarray) -> tuple[float, np.ndarray, np.nda
 def makehuman_alignment(template, mh) -> np.ndarray:
     """(4, 4) similarity MakeHuman -> template frame from MakeHuman's eye, teeth and nose anchors
     to the template's eye joints, teeth joints and nose tip."""
-    return _as_matrix(*_anchor_similarity(template, mh))
+    from sphear_core.registration.baselines import Similarity
 
-
-def _as_matrix(s: float, R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    M = np.eye(4)
-    M[:3, :3] = s * R
-    M[:3, 3] = t
-    return M
+    return Similarity(*_anchor_similarity(template, mh)).matrix()
 
 
 def _anchor_similarity(template, mh):
@@ -383,10 +378,11 @@ def crude_template_map(template, mh, *, iterations: int = 12, stiffness=(30.0, 1
     from sphear_core.geometry.data import SourceMap
     from sphear_core.ops.proximity import ExactSurfaceProjector as SurfaceProjector
     from sphear_core.ops.topology import vertex_normals
+    from sphear_core.registration.baselines import Similarity
     from sphear_core.template.parts import OUTER_SKIN_PARTS
 
     s, R, t = _anchor_similarity(template, mh)
-    align = _as_matrix(s, R, t)
+    align = Similarity(s, R, t).matrix()
     skin = template.vertices[: template.n_skin_vertices].astype(np.float64)
 
     groups = {n: i for i, n in enumerate(mh.group_names)}

@@ -45,6 +45,13 @@ class Similarity:
     def to_dict(self) -> dict:
         return {"scale": self.scale, "rotation": self.rotation.tolist(), "translation": self.translation.tolist()}
 
+    def matrix(self) -> np.ndarray:
+        """(4, 4) homogeneous matrix of the map."""
+        M = np.eye(4)
+        M[:3, :3] = self.scale * np.asarray(self.rotation, np.float64)
+        M[:3, 3] = np.asarray(self.translation, np.float64)
+        return M
+
 
 def landmark_procrustes(template_lmks: np.ndarray, scan_lmks: np.ndarray) -> Similarity:
     """Similarity taking template landmarks (L, 3) onto scan landmarks (L, 3); NaN rows are ignored."""

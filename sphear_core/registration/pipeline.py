@@ -324,6 +324,7 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
         raise InputError(f"project must be one of {PROJECT_MODES}, got {project!r}")
     if template_landmarks not in TEMPLATE_LANDMARKS:
         raise InputError(f"template_landmarks must be one of {TEMPLATE_LANDMARKS}, got {template_landmarks!r}")
+    _check_refine_iterations(refine_iterations)  # before the training, not after it
     tpl = template or default_template()
     V, F, rep = prepare_scan(scan_V, scan_F, name=name)
     if isinstance(landmarks, str):
@@ -399,6 +400,11 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
     return Registration(R, skin_F, P, Pt_all, emb, metrics, V, F, rep, sim)
 
 
+def _check_refine_iterations(n) -> None:
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
+        raise InputError(f"refine_iterations must be an integer >= 0, got {n!r}")
+
+
 def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int = 12) -> np.ndarray:
     """Non-rigid ICP of a registration ``R`` (template vertices in scan coordinates) onto the scan.
 
@@ -412,8 +418,7 @@ def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int
     from sphear_core.registration.projection import _border_faces
 
     ns = template.n_skin_vertices
-    if iterations < 0:
-        raise InputError(f"refine_iterations must be >= 0, got {iterations}")
+    _check_refine_iterations(iterations)
     proj = ExactSurfaceProjector(sim.apply(scan_V), scan_F)
     x = nricp_deform(template, proj, sim.apply(np.asarray(R, np.float64)[:ns]), np.asarray(outer_ids),
                      iterations=iterations, exclude_faces=_border_faces(scan_F, len(scan_V)))

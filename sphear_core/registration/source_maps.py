@@ -125,14 +125,6 @@ def prune_folds(tri: np.ndarray, bary: np.ndarray, SV: np.ndarray, ST: np.ndarra
     return int(bad.sum()), int(sel.sum())
 
 
-def _alignment_matrix(sim) -> np.ndarray:
-    """(4, 4) matrix of a Similarity (source/scan coordinates -> template frame)."""
-    M = np.eye(4)
-    M[:3, :3] = sim.scale * np.asarray(sim.rotation, np.float64)
-    M[:3, 3] = np.asarray(sim.translation, np.float64)
-    return M
-
-
 def map_points(tri, bary, V, T):
     """(N, 3) points of a map (triangle ids (N,), -1 = unmapped; bary (N, 3)) on the mesh (V, T); NaN where unmapped."""
     ok = tri >= 0
@@ -186,8 +178,8 @@ def build_maps(shared=None, *, steps: int = 6000, seed: int = 0, out: Path | Non
         else:
             SV, ST = mh.vertices, mh.triangles
             groups = ((outer_ids, np.nonzero(mh.triangle_group == mh.group_names.index("body"))[0]),)
-        align = _alignment_matrix(reg.alignment)
-        scale = float(np.cbrt(np.linalg.det(align[:3, :3])))
+        align = reg.alignment.matrix()
+        scale = float(reg.alignment.scale)
         rest = tpl.vertices[:n_skin].astype(np.float64)
         # everything in the template frame from here (barycentric coordinates do not change under a similarity)
         SV = np.asarray(SV, np.float64)
