@@ -245,6 +245,21 @@ def test_torch_surface_sampling_matches_the_numpy_contract():
     assert torch.equal(s.points, s2.points)
 
 
+def test_weighted_surface_sampling_follows_area_times_weight():
+    V, F = two_triangles()  # face 0 holds 10 % of the area
+    sampler = TorchSurfaceSampler(torch.as_tensor(V), torch.as_tensor(F))
+    gen = torch.Generator().manual_seed(0)
+    # no weights yet: weighted samples are area-uniform
+    assert abs(float((sampler.sample(20000, gen, weighted=True).face == 0).double().mean()) - 0.1) < 0.01
+    sampler.set_face_weights(torch.tensor([9.0, 1.0]))  # mass 0.9 : 0.9
+    assert abs(float((sampler.sample(20000, gen, weighted=True).face == 0).double().mean()) - 0.5) < 0.015
+    assert abs(float((sampler.sample(20000, gen).face == 0).double().mean()) - 0.1) < 0.01  # uniform unchanged
+    with pytest.raises(ShapeError, match="face weights"):
+        sampler.set_face_weights(torch.ones(3))
+    with pytest.raises(InputError, match="finite"):
+        sampler.set_face_weights(torch.tensor([1.0, float("nan")]))
+
+
 def test_sphere_samples_are_unit_and_uniform():
     y = sample_sphere(50000, np.random.default_rng(0))
     assert_close(np.linalg.norm(y, axis=1), np.ones(len(y)), atol=1e-6, what="norm")
@@ -376,6 +391,44 @@ def test_fit_single_reconstructs_and_reports_errors():
     assert 0.0 <= emb.normal_error_deg(V, F) < 10.0
     again = SurfaceEmbedding.from_arrays(emb.to_arrays())
     assert np.array_equal(again.reconstruct(V), emb.reconstruct(V))
+
+
+def test_error_driven_sampling_draws_where_the_error_is_and_is_reproducible():
+    """adaptive_sampling: part of each step's samples follow a running per-face error estimate."""
+    from sphear_core.registration.train import FaceErrorSampler
+
+    V, F = icosphere(2)
+    sampler = TorchSurfaceSampler(torch.as_tensor(V, dtype=torch.float32), torch.as_tensor(F))
+    fe = FaceErrorSampler(sampler, 0.5, every=10)
+    gen = torch.Generator().manual_seed(0)
+    c = V[F].mean(1)[:, 1]
+    hard = torch.as_tensor(c > 0.7 * c.max())  # a cap of faces with 10x the error
+    for step in range(60):
+        X, face, n_uniform = fe.sample(200, gen, step)
+        assert X.shape == (200, 3) and face.shape == (200,) and n_uniform == 100
+        fe.update(face, torch.where(hard[face], 1.0, 0.1))
+    assert float(fe.face_err[hard].mean()) > 3 * float(fe.face_err[~hard].mean())
+    _, face, n_uniform = fe.sample(4000, gen, 60)  # step 60 rebuilds the weighted CDF
+    share_area = float(sampler.area[hard].sum() / sampler.area.sum())
+    share_uniform = float(hard[face[:n_uniform]].double().mean())
+    share_weighted = float(hard[face[n_uniform:]].double().mean())
+    assert abs(share_uniform - share_area) < 0.03
+    assert share_weighted > 2.5 * share_area, (share_weighted, share_area)
+    # in training: reproducible under the seed, and not the paper's sampling
+    V2 = (V * np.array([1.0, 1.2, 0.9])).astype(np.float32)
+    a = fit_single(V2, F, steps=30, n_surface=128, n_sphere=32, adaptive_sampling=0.5, adaptive_every=10).to_arrays()
+    b = fit_single(V2, F, steps=30, n_surface=128, n_sphere=32, adaptive_sampling=0.5, adaptive_every=10).to_arrays()
+    c = fit_single(V2, F, steps=30, n_surface=128, n_sphere=32).to_arrays()
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+    assert not all(np.array_equal(a[k], c[k]) for k in a if k.startswith("w."))
+    data = ellipsoid_pair()  # the pair trainer samples both surfaces so
+    a, b, c = (fit_pair(*data, steps=12, n_surface=64, n_sphere=16, adaptive_every=4, **o).to_arrays()
+               for o in (dict(adaptive_sampling=0.5), dict(adaptive_sampling=0.5), {}))
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+    assert not all(np.array_equal(a[k], c[k]) for k in a if k.startswith("w."))
+    for bad in (1.0, -0.1):
+        with pytest.raises(InputError, match="adaptive_sampling"):
+            fit_single(V2, F, steps=2, adaptive_sampling=bad)
 
 
 def test_training_variants_run():

@@ -103,7 +103,9 @@ class TorchSurfaceSampler:
     """Repeated area-weighted sampling of one mesh on a torch device.
 
     V: (N, 3) tensor, F: (M, 3) int64 tensor on the same device (already checked by the caller,
-    e.g. with :func:`check_mesh`). The face CDF is built once in float64.
+    e.g. with :func:`check_mesh`). The face CDF is built once in float64. :meth:`set_face_weights`
+    adds a second CDF, area x a per-face weight, that ``sample(..., weighted=True)`` draws from
+    (the error-driven samples of ``TrainConfig.adaptive_sampling``).
     """
 
     def __init__(self, V, F):
@@ -112,17 +114,38 @@ class TorchSurfaceSampler:
         self.V = V
         self.F = F
         tri = V[F].to(torch.float64)  # (M, 3, 3)
-        area = 0.5 * torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], dim=1).norm(dim=1)
-        cdf = torch.cumsum(area, 0)
-        self.cdf = cdf / cdf[-1]
+        self.area = 0.5 * torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], dim=1).norm(dim=1)
+        self.cdf = self._cdf(self.area)
+        self.weighted_cdf = None
 
-    def sample(self, n: int, generator) -> SurfaceSamples:
-        """``n`` samples drawn with ``generator`` (a torch.Generator on the mesh's device)."""
+    @staticmethod
+    def _cdf(mass):
+        import torch
+
+        cdf = torch.cumsum(mass, 0)
+        return cdf / cdf[-1]
+
+    def set_face_weights(self, weight) -> None:
+        """Draw ``weighted`` samples with density proportional to ``weight`` (M,) >= 0 per unit area."""
+        import torch
+
+        w = torch.as_tensor(weight, device=self.area.device, dtype=torch.float64)
+        if w.shape != self.area.shape:
+            raise ShapeError(f"face weights must have shape {tuple(self.area.shape)}, got {tuple(w.shape)}")
+        if not bool(torch.isfinite(w).all()) or bool((w < 0).any()):
+            raise InputError("face weights must be finite and >= 0")
+        mass = self.area * w
+        self.weighted_cdf = self._cdf(mass) if float(mass.sum()) > 0 else None
+
+    def sample(self, n: int, generator, *, weighted: bool = False) -> SurfaceSamples:
+        """``n`` samples drawn with ``generator`` (a torch.Generator on the mesh's device), uniform
+        by area, or by area x face weight when ``weighted`` (uniform until weights are set)."""
         import torch
 
         dev = self.V.device
+        cdf = self.weighted_cdf if weighted and self.weighted_cdf is not None else self.cdf
         r = torch.rand((3, n), generator=generator, device=dev, dtype=torch.float64)
-        face = torch.searchsorted(self.cdf, r[0], right=True).clamp_max(self.F.shape[0] - 1)
+        face = torch.searchsorted(cdf, r[0], right=True).clamp_max(self.F.shape[0] - 1)
         su = r[1].sqrt()
         bary = torch.stack([1.0 - su, su * (1.0 - r[2]), su * r[2]], dim=1).to(self.V.dtype)
         pts = (bary.unsqueeze(-1) * self.V[self.F[face]]).sum(1)

@@ -30,7 +30,17 @@ fixed (not trained). Reproducible under ``seed``: network init and codes come fr
 Tuning notes (CPU, ICT head closed at the neck, A.1, 3k steps unless noted): lr 1e-4 / 3e-4 /
 1e-3 gave 2.11 / 1.44 / 6.08 mm; starting w_reg at 1e-3 instead of 1e-1 gave 1.11 mm (10k
 steps: 0.71 mm); omega0 15 / 30 gave 1.57 / 1.44 mm (w_reg from 1e-1), 60 / 30 gave
-1.34 / 1.11 mm (w_reg from 1e-3); no L_reg at all was worse (2.84 mm). For registration, the first-layer omega0 sets how far
+1.34 / 1.11 mm (w_reg from 1e-3); no L_reg at all was worse (2.84 mm).
+
+Early collapse and ``lr_warmup``: at the full learning rate from step 0, whether the first few
+hundred steps collapse (L_reg 1e1 -> 1e10 while L_rec returns to its starting value) depends on
+the sample draws. A.1 on the ICT head with 1024 samples: seed 0's draws train smoothly; another
+draw of the same distribution collapsed by step 200 (the divergence guard restored the weights
+and halved the lr at step 600); with ``lr_warmup=500`` the same draws trained smoothly, and on
+seed 0 it ends where no warm-up does (0.301 vs 0.293 mm, 10k steps). The default stays 0, the
+setting every committed benchmark used. ``adaptive_sampling`` (:class:`FaceErrorSampler`):
+a quarter of the samples drawn where the error is took the same run from 0.301 to 0.239 mm mean
+(p99 2.54 -> 1.64 mm, normals 6.7 -> 5.2 deg; ``benchmarks/registration_a1.py``). For registration, the first-layer omega0 sets how far
 a landmark's pull reaches: on a sphere -> ellipsoid pair with 40 landmarks, omega0 5 / 10 / 30
 gave 2.0 / 5.0 / 14.6 mm correspondence error after 300 steps (radial projection: 15.4 mm).
 """
@@ -99,10 +109,12 @@ class TrainConfig:
     n_hidden: int = 5
     rff_sigma: float = 8.0
     last_scale: float = 1e-2
+    adaptive_sampling: float = 0.0
+    adaptive_every: int = 100
     seed: int = 0
 
     def check(self) -> "TrainConfig":
-        for name in ("steps", "n_surface", "n_sphere", "hessian_every", "hidden", "n_hidden"):
+        for name in ("steps", "n_surface", "n_sphere", "hessian_every", "hidden", "n_hidden", "adaptive_every"):
             if int(getattr(self, name)) < 1:
                 raise InputError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not self.lr > 0:
@@ -113,6 +125,8 @@ class TrainConfig:
             raise InputError(f"w_lmks must be >= 0, got {self.w_lmks}")
         if self.w_def < 0:
             raise InputError(f"w_def must be >= 0, got {self.w_def}")
+        if not 0.0 <= self.adaptive_sampling < 1.0:
+            raise InputError(f"adaptive_sampling must be in [0, 1), got {self.adaptive_sampling}")
         if self.w_def > 0 and self.hessian != "closed":
             raise InputError("w_def needs hessian='closed' (the deformation term uses the closed-form Hessians)")
         return self
@@ -161,6 +175,48 @@ def autograd_hessian_sq(module: SphereEmbedding, y: torch.Tensor, mod: Modulatio
     out_arg = output if has_out else torch.zeros_like(y)
     H = vmap(hessian(g1, argnums=0), in_dims=(0, 0, 0))(y, hidden, out_arg)  # (N, 3, 3, 3)
     return H.square().sum(dim=(1, 2, 3))
+
+
+class FaceErrorSampler:
+    """Error-driven surface sampling (``TrainConfig.adaptive_sampling``; not in the paper).
+
+    Each step draws ``round(fraction * n)`` of its ``n`` surface samples with density proportional
+    to a running estimate of the reconstruction error of the face they fall on, the rest uniform
+    by area as in the paper. The estimate is an exponential average (weight ``EMA``) of the
+    residuals ||x - g(f(x))|| of the samples drawn on each face, so it costs nothing beyond the
+    step itself; the weighted CDF is rebuilt every ``every`` steps. Faces start at weight 1, so
+    until the first rebuild every sample is area-uniform. A face's weight is capped at ``MAX_RATIO``
+    x the mean estimate, so that the heavy tail of the error (lid and lip creases, nostrils)
+    cannot draw most samples into a few faces. (A precaution: the blow-up first seen with this
+    sampling was the early-training collapse of the module docstring, which plain sampling shows
+    too with other draws.)
+    """
+
+    EMA = 0.5
+    MAX_RATIO = 4.0
+
+    def __init__(self, sampler: TorchSurfaceSampler, fraction: float, every: int):
+        self.sampler, self.fraction, self.every = sampler, float(fraction), int(every)
+        self.face_err = torch.ones(sampler.F.shape[0], device=sampler.F.device, dtype=torch.float64)
+        self.calibrated = False
+
+    def sample(self, n: int, generator, step: int) -> tuple[torch.Tensor, torch.Tensor, int]:
+        """(points (n, 3), faces (n,), number of uniform samples first in the batch)."""
+        if step and step % self.every == 0:
+            self.sampler.set_face_weights(self.face_err.clamp_max(self.MAX_RATIO * float(self.face_err.mean())))
+        n_w = int(round(self.fraction * n))
+        a = self.sampler.sample(n - n_w, generator)
+        if n_w == 0:
+            return a.points, a.face, n
+        b = self.sampler.sample(n_w, generator, weighted=True)
+        return torch.cat([a.points, b.points]), torch.cat([a.face, b.face]), n - n_w
+
+    def update(self, face: torch.Tensor, residual: torch.Tensor) -> None:
+        r = residual.detach().to(torch.float64)
+        if not self.calibrated:  # first residuals set the scale of the faces not seen yet
+            self.face_err.fill_(float(r.mean()))
+            self.calibrated = True
+        self.face_err[face] = (1.0 - self.EMA) * self.face_err[face] + self.EMA * r
 
 
 class _Trainer:
@@ -286,21 +342,33 @@ class PairTrainer(_Trainer):
                                              torch.as_tensor(sF, device=dev))
         self.P_t = torch.as_tensor(self.norm_t.to_unit(tL), **f32)
         self.P_s = torch.as_tensor(self.norm_s.to_unit(sL), **f32)
+        self.adaptive = None if cfg.adaptive_sampling <= 0 else tuple(
+            FaceErrorSampler(sm, cfg.adaptive_sampling, cfg.adaptive_every) for sm in (self.sampler_t, self.sampler_s))
 
     def step(self, return_losses: bool = False) -> dict[str, float] | None:
         """One optimisation step; returns the loss terms as floats when ``return_losses``."""
         cfg, k = self.cfg, self.step_index
         n, L = cfg.n_surface, self.P_t.shape[0]
-        X_t = self.sampler_t.sample(n, self.gen).points
-        X_s = self.sampler_s.sample(n, self.gen).points
+        if self.adaptive is None:
+            X_t = self.sampler_t.sample(n, self.gen).points
+            X_s = self.sampler_s.sample(n, self.gen).points
+        else:
+            (X_t, face_t, n_uniform), (X_s, face_s, _) = (a.sample(n, self.gen, k) for a in self.adaptive)
         # both surfaces in one batch: points (2, N, 3), modulations (2, 1, D)
         mod_e = per_code(self.module.encoder_modulation(self.codes))
         mod_d = per_code(self.module.decoder_modulation(self.codes))
         y = self.module.encode_with(torch.stack([torch.cat([X_t, self.P_t]), torch.cat([X_s, self.P_s])]), mod_e)
         y_surf, q = torch.split(y, [n, L], dim=1)
         X = torch.stack([X_t, X_s])
-        l_rec = rec_loss(X, self.module.decode_with(y_surf, mod_d))
-        self._last_rec = l_rec.detach()
+        if self.adaptive is None:
+            l_rec = rec_loss(X, self.module.decode_with(y_surf, mod_d))
+            self._last_rec = l_rec.detach()
+        else:
+            residual = (X - self.module.decode_with(y_surf, mod_d)).norm(dim=-1)  # (2, n)
+            for a, face, r in zip(self.adaptive, (face_t, face_s), residual):
+                a.update(face, r)
+            l_rec = residual.mean()
+            self._last_rec = residual[:, :n_uniform].detach().mean()
         l_lmks = lmks_loss(q[0], q[1])
         w_reg = w_reg_schedule(k, cfg.steps, cfg.w_reg_start, cfg.w_reg_end)
         loss = l_rec + cfg.w_lmks * l_lmks
@@ -324,7 +392,7 @@ class PairTrainer(_Trainer):
         self.step_index += 1
         if not return_losses:
             return None
-        return {"loss": float(loss.detach()), "rec": float(l_rec.detach()), "lmks": float(l_lmks.detach()),
+        return {"loss": float(loss.detach()), "rec": float(self._last_rec), "lmks": float(l_lmks.detach()),
                 "reg": float(l_reg.detach()) / cfg.hessian_every if l_reg is not None else float("nan"),
                 "w_reg": w_reg, "def": float(l_def.detach()) / cfg.hessian_every if l_def is not None else float("nan")}
 
@@ -347,12 +415,21 @@ class SurfaceTrainer(_Trainer):
         self.norm = surface_normalization(V, F)
         self.sampler = TorchSurfaceSampler(torch.as_tensor(self.norm.to_unit(V), device=dev, dtype=torch.float32),
                                            torch.as_tensor(F, device=dev))
+        self.adaptive = (FaceErrorSampler(self.sampler, cfg.adaptive_sampling, cfg.adaptive_every)
+                         if cfg.adaptive_sampling > 0 else None)
 
     def step(self, return_losses: bool = False) -> dict[str, float] | None:
         cfg, k = self.cfg, self.step_index
-        X = self.sampler.sample(cfg.n_surface, self.gen).points
-        l_rec = rec_loss(X, self.module.decode_with(self.module.encode_with(X, None), None))
-        self._last_rec = l_rec.detach()
+        if self.adaptive is None:
+            X = self.sampler.sample(cfg.n_surface, self.gen).points
+            l_rec = rec_loss(X, self.module.decode_with(self.module.encode_with(X, None), None))
+            self._last_rec = l_rec.detach()
+        else:
+            X, face, n_uniform = self.adaptive.sample(cfg.n_surface, self.gen, k)
+            residual = (X - self.module.decode_with(self.module.encode_with(X, None), None)).norm(dim=-1)
+            self.adaptive.update(face, residual)
+            l_rec = residual.mean()
+            self._last_rec = residual[:n_uniform].detach().mean()  # the area-uniform part: comparable to the paper's
         w_reg = w_reg_schedule(k, cfg.steps, cfg.w_reg_start, cfg.w_reg_end)
         Y = sample_sphere_torch(cfg.n_sphere, self.gen, device=self.device).unsqueeze(0)
         l_reg = self._reg(Y, None, k)
@@ -361,7 +438,7 @@ class SurfaceTrainer(_Trainer):
         self.step_index += 1
         if not return_losses:
             return None
-        return {"loss": float(loss.detach()), "rec": float(l_rec.detach()),
+        return {"loss": float(loss.detach()), "rec": float(self._last_rec),
                 "reg": float(l_reg.detach()) / cfg.hessian_every if l_reg is not None else float("nan"), "w_reg": w_reg}
 
     def result(self) -> SurfaceEmbedding:
