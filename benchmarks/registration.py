@@ -3,11 +3,16 @@
 Targets are ICT-FaceKit identities (neutral, and with random sparse ARKit expressions), capped,
 re-tessellated at 2 mm to an unrelated topology, in three variants: clean, scanner-like noise
 (sigma 0.2 mm) and holes (under the chin and at both ears). Ground-truth correspondence of every
-template skin vertex is known exactly (the template was built on ICT's surface). All methods get
-the same automatic landmarks (16 views, FaceMesh, triangulation, surface refinement).
+template skin vertex is known exactly (the template was built on ICT's surface). MakeHuman targets
+(``mh_clean``, ``mh_noise``: random macro/detail mixes of hm08, neutral, cut and re-tessellated the
+same way) have no exact correspondence: their ground truth is the committed template -> hm08 map
+(built by this registration, so it favours SR), and every method is also scored against the older
+NR-ICP map (``corr_face_mean_vs_nricp_map``, which favours NR-ICP). All methods get the same
+automatic landmarks (16 views, FaceMesh, triangulation, surface refinement).
 
     python benchmarks/registration.py --n 5 --variants clean noise holes --steps 2000 --threads 1 --out DIR &
     python benchmarks/registration.py --n 5 --variants clean noise holes --steps 2000 --threads 1 --out DIR
+    python benchmarks/registration.py --n 5 --variants mh_clean mh_noise --steps 2000 --threads 1 --out DIR
 
 Per-target results are cached as JSON (the benchmark resumes, and several processes may share
 one ``--out`` to use more cores: each claims a target with a lock file). The script prints a
@@ -33,11 +38,13 @@ sys.path.insert(0, str(ROOT))
 from sphear_core.landmarks.multiview import LANDMARK_LIGHTS  # noqa: E402
 from sphear_core.ops.proximity import ExactSurfaceProjector as SurfaceProjector  # noqa: E402
 from sphear_core.registration import baselines  # noqa: E402
-from sphear_core.registration.synthetic import make_target  # noqa: E402
+from sphear_core.registration.synthetic import make_mh_target, make_target  # noqa: E402
 from sphear_core.template.sources import load_ict  # noqa: E402
 from sphear_core.template.template import load_template  # noqa: E402
 
 FACE_PARTS = ("face", "lips", "ear_left", "ear_right")
+# ICT-FaceKit targets (exact ground truth), then MakeHuman mixes (neutral only; ground truth through a map)
+VARIANTS = ("clean", "noise", "holes", "mh_clean", "mh_noise")
 METHODS = ("sr", "sr_proj", "sr_refine", "procrustes", "nricp", "dt")
 LABELS = {"sr": "SR (ours)", "sr_proj": "SR + projection", "sr_refine": "SR + ICP refine", "procrustes": "Procrustes",
           "nricp": "NR-ICP (amberg)", "dt": "DT-style (sumner)"}
@@ -47,14 +54,21 @@ LABELS = {"sr": "SR (ours)", "sr_proj": "SR + projection", "sr_refine": "SR + IC
 DERIVED = ("sr_proj", "sr_refine")
 
 
-def evaluate(template, R, tgt, lm_scan_gt, P_scan) -> dict:
-    """Correspondence error on the face region and all outer skin, surface distances, landmark error (mm)."""
+def _correspondence(template, R, gt_vertices, gt_valid):
+    """(per-vertex error mm (NaN without ground truth), face mask, outer-skin mask)."""
     n = len(R)
     vp = template.vertex_part[:n]
-    valid = tgt.gt_valid[:n]
+    valid = gt_valid[:n]
     face = valid & np.isin(vp, [template.part_id(p) for p in FACE_PARTS])
     outer = valid & np.isin(vp, [template.part_id(p) for p in FACE_PARTS + ("scalp", "neck")])
-    err = np.linalg.norm(R - tgt.gt_vertices[:n], axis=1) * 1e3
+    return np.linalg.norm(R - gt_vertices[:n], axis=1) * 1e3, face, outer
+
+
+def evaluate(template, R, tgt, lm_scan_gt, P_scan) -> dict:
+    """Correspondence error on the face region and all outer skin, surface distances, landmark error (mm);
+    for targets with further ground truths (MakeHuman) also the correspondence error under each."""
+    n = len(R)
+    err, face, outer = _correspondence(template, R, tgt.gt_vertices, tgt.gt_valid)
     skin_F = template.faces[template.skin_faces]
     d_t2s = SurfaceProjector(tgt.vertices, tgt.faces).project(R[face])[3] * 1e3
     rng = np.random.default_rng(0)
@@ -71,6 +85,10 @@ def evaluate(template, R, tgt, lm_scan_gt, P_scan) -> dict:
     lm_err = (np.full(468, np.nan) if P_scan is None  # filled in by the caller
               else np.linalg.norm(P_scan[:468] - lm_scan_gt[:468], axis=1) * 1e3)
     found = np.isfinite(lm_err).any()
+    other = {}
+    for k, gt in tgt.other_gt.items():
+        e, f, _ = _correspondence(template, R, *gt)
+        other[f"corr_face_mean_vs_{k}"] = float(e[f].mean())
     return {
         "corr_face_mean": float(err[face].mean()), "corr_face_median": float(np.median(err[face])),
         "corr_outer_mean": float(err[outer].mean()), "corr_outer_median": float(np.median(err[outer])),
@@ -80,6 +98,7 @@ def evaluate(template, R, tgt, lm_scan_gt, P_scan) -> dict:
         "landmark_median": float(np.nanmedian(lm_err)) if found else float("nan"),
         "landmark_per_point_mm": np.nan_to_num(lm_err, nan=-1.0).astype(np.float32).tolist(),
         "per_vertex_error_mm": err.astype(np.float32).tolist(),
+        **other,
     }
 
 
@@ -88,7 +107,7 @@ def gt_landmarks(template, tgt, face=None, bary=None):
     template's defined 478), through the ground-truth correspondence."""
     if face is None:
         face, bary = template.landmarks478
-    tri = np.nan_to_num(tgt.gt_vertices)[template.faces[face]]
+    tri = tgt.gt_vertices[template.faces[face]]  # NaN where a corner has no ground truth
     return np.einsum("lk,lkd->ld", bary, tri)
 
 
@@ -142,12 +161,34 @@ def run_target(template, ict, idx, variant, expression, args, cache: Path) -> di
 
 
 def _seed(idx: int, variant: str, expression: bool) -> int:
-    return 1000 * (1 + ["clean", "noise", "holes"].index(variant)) + 100 * int(expression) + idx
+    return 1000 * (1 + list(VARIANTS).index(variant)) + 100 * int(expression) + idx
+
+
+_MH: dict = {}
+
+
+def _makehuman(template):
+    """(Loaded once per process) hm08, its target blender, the committed template -> hm08 map (the ground truth of the
+    MakeHuman targets) and the older NR-ICP map (a second ground truth, see make_mh_target)."""
+    from sphear_core.geometry.cli import DEFAULT_MH_MAP
+    from sphear_core.geometry.data import SourceMap
+    from sphear_core.geometry.makehuman import MakeHumanBlender, crude_template_map
+    from sphear_core.template.sources import load_makehuman
+
+    if template.hash not in _MH:
+        mh = load_makehuman()
+        _MH[template.hash] = (mh, MakeHumanBlender(mh), SourceMap.load(DEFAULT_MH_MAP, template.hash),
+                              crude_template_map(template, mh))
+    return _MH[template.hash]
 
 
 def _target(template, ict, idx, variant, expression, name):
-    return make_target(ict, template, np.random.default_rng(_seed(idx, variant, expression)), name=name,
-                       expression=expression, variant=variant)
+    rng = np.random.default_rng(_seed(idx, variant, expression))
+    if variant.startswith("mh_"):
+        mh, blender, sr_map, nricp_map = _makehuman(template)
+        return make_mh_target(mh, template, sr_map, rng, name=name, variant=variant[3:], blender=blender,
+                              other_maps={"nricp_map": nricp_map})
+    return make_target(ict, template, rng, name=name, expression=expression, variant=variant)
 
 
 def _derived(method: str, template, R_sr, tgt, sr_metrics: dict) -> dict:
@@ -291,7 +332,8 @@ def heatmap(template, results, method: str, path: Path):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, default=5, help="targets per variant and expression state (neutral/expr)")
-    ap.add_argument("--variants", nargs="+", default=["clean", "noise", "holes"])
+    ap.add_argument("--variants", nargs="+", default=["clean", "noise", "holes"], choices=VARIANTS,
+                    help="ICT-FaceKit clean / noise / holes; MakeHuman mh_clean / mh_noise (neutral only)")
     ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     ap.add_argument("--steps", type=int, default=3000, help="spherical registration steps")
     ap.add_argument("--landmarks", default="auto", choices=("auto", "gt"),
@@ -327,11 +369,12 @@ def main(argv=None) -> int:
     # variant with about the same number of finished targets
     for i in range(args.n):
         for variant in args.variants:
-            for expression in (False, True):
+            for expression in (False,) if variant.startswith("mh_") else (False, True):
                 r = run_target(template, ict, i, variant, expression, args, cache)
                 if r is not None:
                     results.append(r)
-    print(f"{len(results)} of {args.n * len(args.variants) * 2} targets finished")
+    n_wanted = args.n * sum(1 if v.startswith("mh_") else 2 for v in args.variants)
+    print(f"{len(results)} of {n_wanted} targets finished")
     if not results:
         return 1
     # table like Tab. 2: method x (neutral, expression), per variant
@@ -381,12 +424,24 @@ def main(argv=None) -> int:
                 if rs:
                     ratio[key] = float(np.mean([r["methods"][ours]["corr_face_mean"] for r in rs])
                                        / np.mean([r["methods"]["nricp"]["corr_face_mean"] for r in rs]))
-            if len(ratio) == 2:
+            if len(ratio) == (1 if variant.startswith("mh_") else 2):
                 ratio["n_targets"] = len(both)
                 summary[f"{variant}/{ours}_over_nricp"] = ratio
                 print(f"{variant}: {LABELS[ours]} / NR-ICP face correspondence on the {len(both)} targets with both: "
-                      f"neutral {ratio['neutral_mean_mm']:.2f}, expressions {ratio['expression_mean_mm']:.2f} "
-                      f"(target <= 0.33)")
+                      + ", ".join(f"{k.split('_')[0]} {v:.2f}" for k, v in ratio.items() if k != "n_targets")
+                      + " (target <= 0.33)")
+    # MakeHuman: the same registrations against the second ground truth (the older NR-ICP map)
+    for variant in [v for v in args.variants if v.startswith("mh_")]:
+        cells = {}
+        for method in args.methods:
+            v = [r["methods"][method]["corr_face_mean_vs_nricp_map"] for r in results
+                 if r["variant"] == variant and method in r["methods"]]
+            if v:
+                cells[method] = float(np.mean(v))
+        if cells:
+            summary[f"{variant}/vs_nricp_map"] = cells
+            print(f"{variant}, ground truth = the older NR-ICP map instead (face correspondence, mm): "
+                  + "; ".join(f"{LABELS[m]} {c:.2f}" for m, c in cells.items()))
     # the targets that have every method (sr_proj is missing on targets run before it existed)
     paired = [r for r in results if all(m in r["methods"] for m in args.methods)]
     if paired and len(paired) < len(results):
@@ -405,22 +460,28 @@ def main(argv=None) -> int:
             print(f"  {variant} ({len(rs)}): " + "; ".join(
                 f"{LABELS[m]} {c['corr_face_mean']:.2f} / {c['s2t_skin_mean']:.3f} / {c['t2s_mean']:.3f}"
                 for m, c in cells.items()))
-    if "sr" in args.methods and any("sr" in r["methods"] for r in results):
-        hm = heatmap(template, results, "sr", out / "heatmap_sr.png")
-        summary["heatmap_sr_mean_mm"] = hm
-    if "sr_refine" in args.methods and any("sr_refine" in r["methods"] for r in results):
-        summary["heatmap_sr_refine_mean_mm"] = heatmap(template, results, "sr_refine", out / "heatmap_sr_refine.png")
-    if "nricp" in args.methods and any("nricp" in r["methods"] for r in results):
-        heatmap(template, results, "nricp", out / "heatmap_nricp.png")
-    # per-landmark error of the automatic landmarks (the same for every method), by FaceMesh group
-    per = np.array([r["methods"][next(iter(r["methods"]))]["landmark_per_point_mm"] for r in results])
-    per = np.where(per < 0, np.nan, per)
-    groups = {k: float(np.nanmean(per[:, [i for i in v if i < 468]])) for k, v in template.landmark_groups.items()
-              if any(i < 468 for i in v)}
-    summary["auto_landmark_error_mm"] = {"mean": float(np.nanmean(per)), "median": float(np.nanmedian(per)),
-                                         "groups": groups}
-    print("automatic landmark error vs ground truth (mm): mean %.2f, median %.2f; by group: %s" % (
-        np.nanmean(per), np.nanmedian(per), ", ".join(f"{k} {v:.2f}" for k, v in groups.items())))
+    # heat-maps and landmark errors per source: ICT-FaceKit (exact ground truth), MakeHuman (a map's)
+    for prefix, group in (("", [r for r in results if not r["variant"].startswith("mh_")]),
+                          ("mh_", [r for r in results if r["variant"].startswith("mh_")])):
+        for method in ("sr", "sr_refine", "nricp"):
+            if method in args.methods and any(method in r["methods"] for r in group):
+                hm = heatmap(template, group, method, out / f"heatmap_{prefix}{method}.png")
+                if method != "nricp":
+                    summary[f"heatmap_{prefix}{method}_mean_mm"] = hm
+        if not group:
+            continue
+        # per-landmark error of the automatic landmarks (the same for every method), by FaceMesh group
+        per = np.array([r["methods"][next(iter(r["methods"]))]["landmark_per_point_mm"] for r in group])
+        per = np.where(per < 0, np.nan, per)
+        with warnings.catch_warnings():  # a point without ground truth on every target: NaN
+            warnings.simplefilter("ignore", RuntimeWarning)
+            groups = {k: float(np.nanmean(per[:, [i for i in v if i < 468]]))
+                      for k, v in template.landmark_groups.items() if any(i < 468 for i in v)}
+        summary[f"{prefix}auto_landmark_error_mm"] = {"mean": float(np.nanmean(per)),
+                                                     "median": float(np.nanmedian(per)), "groups": groups}
+        print("%sautomatic landmark error vs ground truth (mm): mean %.2f, median %.2f; by group: %s" % (
+            "MakeHuman " if prefix else "", np.nanmean(per), np.nanmedian(per),
+            ", ".join(f"{k} {v:.2f}" for k, v in groups.items())))
     meta = {"steps": args.steps, "refine": args.refine, "landmarks": args.landmarks,
             "template_landmarks": args.template_landmarks, "w_def": args.w_def,
             "template_landmark_max_offset_mm": None if args.all_template_landmarks else 10.0,

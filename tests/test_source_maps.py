@@ -102,6 +102,34 @@ def test_committed_makehuman_map_is_the_spherical_registration_and_has_no_folds(
     assert not folded_faces(P, rest, template.faces[template.skin_faces], m.alignment).any()
 
 
+def test_makehuman_benchmark_target_has_its_ground_truth_on_the_scan(template, mh):
+    """make_mh_target: a random hm08 mix, cut, closed and re-tessellated, its ground truth the map
+    evaluated on the mix (on the scan's surface), a second map's ground truth alongside."""
+    from sphear_core.geometry.cli import DEFAULT_MH_MAP
+    from sphear_core.geometry.data import SourceMap
+    from sphear_core.ops.proximity import ExactSurfaceProjector
+    from sphear_core.registration.synthetic import make_mh_target
+
+    m = SourceMap.load(DEFAULT_MH_MAP, template.hash)
+    other = SourceMap(np.where(np.arange(len(m.triangle)) % 2 == 0, m.triangle, -1), m.bary, "half")
+    t = make_mh_target(mh, template, m, np.random.default_rng(3), name="mh", other_maps={"half": other})
+    again = make_mh_target(mh, template, m, np.random.default_rng(3), name="mh")
+    assert np.array_equal(t.vertices, again.vertices) and t.info["macro"] == again.info["macro"]
+    assert np.array_equal(t.gt_valid, m.mapped) and np.isnan(t.gt_vertices[~m.mapped]).all()
+    gt = t.gt_vertices[t.gt_valid]
+    d = ExactSurfaceProjector(t.vertices, t.faces).project(gt)[3]
+    assert np.median(d) < 2e-4 and np.percentile(d, 95) < 1e-3, (np.median(d), np.percentile(d, 95))
+    # not hm08's default head: the mix moved the face
+    base = map_points(m.triangle, m.bary, np.asarray(mh.vertices, np.float64), mh.triangles)[t.gt_valid]
+    assert np.linalg.norm(gt - base, axis=1).mean() > 2e-3
+    half_gt, half_valid = t.other_gt["half"]
+    assert np.array_equal(half_valid, other.mapped) and np.allclose(half_gt[half_valid], t.gt_vertices[half_valid])
+    noisy = make_mh_target(mh, template, m, np.random.default_rng(3), name="mh", variant="noise")
+    assert 1e-4 < np.abs(noisy.vertices - t.vertices).std() < 3e-4
+    with pytest.raises(ValueError, match="holes"):
+        make_mh_target(mh, template, m, np.random.default_rng(3), name="mh", variant="holes")
+
+
 def test_data_cli_uses_the_committed_map_and_keeps_its_copy_on_resume(tmp_path, shared_data, caplog):
     from sphear_core.geometry.cli import DEFAULT_MH_MAP, make_data_main
 

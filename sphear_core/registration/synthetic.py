@@ -5,7 +5,8 @@ sees it — the outer skin with the neck, eye and mouth openings closed, no sock
 isotropically to an unrelated topology. The template was built on ICT's surface, so every template skin vertex has an exact
 (ICT triangle, barycentric) address; evaluating that address on the deformed ICT mesh gives the
 ground-truth position of the vertex on the target. Variants add scanner-like noise or cut holes
-(under the chin, at the ears).
+(under the chin, at the ears). :func:`make_mh_target` makes MakeHuman targets, whose ground truth
+is a template -> hm08 map instead (not exact).
 """
 
 from __future__ import annotations
@@ -25,6 +26,9 @@ class Target:
     gt_vertices: np.ndarray  # (V_template, 3) where each template vertex belongs; NaN where unknown
     gt_valid: np.ndarray  # (V_template,) bool
     info: dict = field(default_factory=dict)
+    # further ground truths {name: (gt_vertices, gt_valid)} where the correspondence is not exact
+    # (MakeHuman: the older NR-ICP map beside the committed one), to compare methods under each
+    other_gt: dict = field(default_factory=dict)
 
 
 def ict_head(ict, identity: np.ndarray | None = None, expression: dict | None = None) -> np.ndarray:
@@ -110,3 +114,38 @@ def make_target(ict, template, rng: np.random.Generator, *, name: str, expressio
     gt = np.full((template.n_vertices, 3), np.nan)
     gt[valid] = np.einsum("vk,vkd->vd", bary[valid], V_ict[ict.triangles[tri[valid]]])
     return Target(name, U.astype(np.float64), G, gt, valid, info)
+
+
+def make_mh_target(mh, template, source_map, rng: np.random.Generator, *, name: str, variant: str = "clean",
+                   edge: float = 2.0e-3, noise_m: float = 0.2e-3, blender=None, other_maps=None) -> Target:
+    """One MakeHuman benchmark target: a random macro/detail mix of hm08 (the G dataset's sampler),
+    its head cut at the template's neck plane with the openings closed (``source_maps.mh_scan``),
+    re-tessellated at ``edge`` like the ICT targets; ``variant`` clean or noise.
+
+    MakeHuman has no exact template correspondence: the ground truth is ``source_map`` (a template ->
+    hm08 :class:`~sphear_core.geometry.data.SourceMap`) evaluated on the mixed mesh, which keeps hm08's
+    topology. Template vertices the map leaves unmapped have no ground truth. Any error of the map
+    itself is counted as registration error, so compare methods under more than one map:
+    ``other_maps`` {name: SourceMap} give further ground truths (``Target.other_gt``).
+    """
+    from dataclasses import replace
+
+    from sphear_core.geometry.makehuman import MakeHumanBlender
+    from sphear_core.registration.source_maps import map_points, mh_scan
+
+    if variant not in ("clean", "noise"):
+        raise ValueError(f"MakeHuman targets come clean or with noise, not {variant!r}")
+    blender = blender or MakeHumanBlender(mh)
+    ident = blender.sample_identity(rng)
+    V_mh = blender.identity_vertices(ident)
+    Vc, Fc = mh_scan(replace(mh, vertices=V_mh.astype(np.float32)), template)
+    U, G = retessellate(Vc, Fc, edge)
+    info = {"source": "makehuman_hm08", "macro": vars(ident.macro), "details": ident.details, "variant": variant,
+            "edge_m": edge, "ground_truth": source_map.source_name}
+    if variant == "noise":
+        U = U + rng.normal(0.0, noise_m, U.shape)
+        info["noise_m"] = noise_m
+    gt = map_points(source_map.triangle, source_map.bary, V_mh, mh.triangles)
+    other = {k: (map_points(m.triangle, m.bary, V_mh, mh.triangles), m.mapped.copy())
+             for k, m in (other_maps or {}).items()}
+    return Target(name, U.astype(np.float64), G, gt, source_map.mapped.copy(), info, other)
