@@ -414,6 +414,7 @@ def test_error_driven_sampling_draws_where_the_error_is_and_is_reproducible():
     share_weighted = float(hard[face[n_uniform:]].double().mean())
     assert abs(share_uniform - share_area) < 0.03
     assert share_weighted > 2.5 * share_area, (share_weighted, share_area)
+    assert FaceErrorSampler(sampler, 0.999, every=10).sample(512, gen, 0)[2] == 1  # never no uniform sample
     # in training: reproducible under the seed, and not the paper's sampling
     V2 = (V * np.array([1.0, 1.2, 0.9])).astype(np.float32)
     a = fit_single(V2, F, steps=30, n_surface=128, n_sphere=32, adaptive_sampling=0.5, adaptive_every=10).to_arrays()

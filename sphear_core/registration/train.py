@@ -204,7 +204,7 @@ class FaceErrorSampler:
         """(points (n, 3), faces (n,), number of uniform samples first in the batch)."""
         if step and step % self.every == 0:
             self.sampler.set_face_weights(self.face_err.clamp_max(self.MAX_RATIO * float(self.face_err.mean())))
-        n_w = int(round(self.fraction * n))
+        n_w = min(int(round(self.fraction * n)), n - 1)  # keep one area-uniform sample: the guard watches those
         a = self.sampler.sample(n - n_w, generator)
         if n_w == 0:
             return a.points, a.face, n
@@ -365,7 +365,7 @@ class PairTrainer(_Trainer):
             self._last_rec = l_rec.detach()
         else:
             residual = (X - self.module.decode_with(y_surf, mod_d)).norm(dim=-1)  # (2, n)
-            for a, face, r in zip(self.adaptive, (face_t, face_s), residual):
+            for a, face, r in zip(self.adaptive, (face_t, face_s), residual, strict=True):
                 a.update(face, r)
             l_rec = residual.mean()
             self._last_rec = residual[:, :n_uniform].detach().mean()
