@@ -29,14 +29,10 @@ REMESH_EDGE = 2.0e-3  # as the registration benchmark's targets
 
 
 def surfaces(ict, names=("ict_scan_like", "ict_with_sockets")):
-    from sphear_core.registration.prior import close_openings
+    from sphear_core.registration.source_maps import ict_scan
     from sphear_core.template.skin import source_skin
 
-    tri = ict.triangles[ict.part_triangles("face", "head_and_neck")]
-    used = np.unique(tri)
-    remap = -np.ones(len(ict.vertices), np.int64)
-    remap[used] = np.arange(len(used))
-    scan_like = close_openings(ict.vertices[used].astype(np.float64), remap[tri])
+    scan_like = ict_scan(ict)
     src = source_skin(ict)
     out = {"ict_scan_like": scan_like, "ict_with_sockets": (src.vertices, src.faces)}
     if "ict_scan_remeshed" in names:

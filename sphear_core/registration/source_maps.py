@@ -32,7 +32,7 @@ log = logging.getLogger(__name__)
 
 
 def ict_scan(ict):
-    """ICT's outer skin, openings closed: what the registration sees; plus its triangle ids."""
+    """ICT's outer skin (face and head-and-neck), openings closed: what the registration sees, as (V, F)."""
     tri_ids = ict.part_triangles("face", "head_and_neck")
     tri = ict.triangles[tri_ids]
     used = np.unique(tri)
@@ -52,10 +52,8 @@ def mh_scan(mh, template=None):
     """
     tri = mh.triangles[mh.triangle_group == mh.group_names.index("body")]
     if template is not None:
-        from scipy.sparse import coo_matrix
-        from scipy.sparse.csgraph import connected_components
-
         from sphear_core.geometry.makehuman import makehuman_alignment
+        from sphear_core.registration.pipeline import _components
 
         align = makehuman_alignment(template, mh)
         X = np.asarray(mh.vertices, np.float64) @ align[:3, :3].T + align[:3, 3]
@@ -65,11 +63,8 @@ def mh_scan(mh, template=None):
         if n @ (template.vertices.mean(0) - c) < 0:
             n = -n
         tri = tri[(((X - c) @ n)[tri] > 0).all(1)]
-        m = len(mh.vertices)
-        A = coo_matrix((np.ones(2 * len(tri)), (np.r_[tri[:, 0], tri[:, 1]], np.r_[tri[:, 1], tri[:, 2]])), (m, m))
-        _, label = connected_components(A, directed=False)
-        big = np.bincount(label[tri[:, 0]]).argmax()
-        tri = tri[label[tri[:, 0]] == big]
+        label = _components(tri, len(mh.vertices))  # per triangle, as prepare_scan keeps a scan's largest piece
+        tri = tri[label == np.bincount(label).argmax()]
     used = np.unique(tri)
     remap = -np.ones(len(mh.vertices), np.int64)
     remap[used] = np.arange(len(used))
