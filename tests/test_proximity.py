@@ -36,3 +36,15 @@ def test_projectors_match_brute_force(cls):
     assert np.allclose(np.einsum("nk,nkd->nd", bary, V[F[face]]), pts, atol=1e-9)
     if cls is ExactSurfaceProjector:
         assert np.allclose(dist, want, atol=1e-9)
+
+
+def test_compact_drops_unreferenced_vertices_and_keeps_the_faces_shape():
+    from sphear_core.ops.topology import compact
+
+    V = np.arange(8 * 3, dtype=np.float64).reshape(8, 3)
+    F = np.array([[6, 2, 4], [4, 2, 7]])
+    used, G = compact(F, len(V))
+    assert used.tolist() == [2, 4, 6, 7] and G.tolist() == [[2, 0, 1], [1, 0, 3]]
+    assert np.array_equal(V[used][G], V[F])  # the same triangles
+    used, G = compact(np.zeros((0, 3), np.int64), 5)
+    assert used.size == 0 and G.shape == (0, 3)

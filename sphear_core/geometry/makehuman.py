@@ -31,6 +31,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from sphear_core.errors import InputError
+from sphear_core.template.landmark_fit import similarity
 
 __all__ = [
     "AGE_ANCHORS",
@@ -326,18 +327,6 @@ def rigid_align(vertices: np.ndarray, reference: np.ndarray, idx: np.ndarray) ->
     return (a - ma) @ R.T + mb
 
 
-def _similarity(a: np.ndarray, b: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """Least-squares similarity with b ~ s R a + t (Umeyama)."""
-    ma, mb = a.mean(0), b.mean(0)
-    A, B = a - ma, b - mb
-    U, S, Vt = np.linalg.svd(B.T @ A)
-    D = np.eye(3)
-    D[2, 2] = np.sign(np.linalg.det(U @ Vt))
-    R = U @ D @ Vt
-    s = float((S * np.diag(D)).sum() / (A ** 2).sum())
-    return s, R, mb - s * R @ ma
-
-
 def makehuman_alignment(template, mh) -> np.ndarray:
     """(4, 4) similarity MakeHuman -> template frame from MakeHuman's eye, teeth and nose anchors
     to the template's eye joints, teeth joints and nose tip."""
@@ -355,7 +344,7 @@ def _anchor_similarity(template, mh):
     dst = np.stack([template.joint_positions[jn.index("eye_left")], template.joint_positions[jn.index("eye_right")],
                     template.joint_positions[jn.index("teeth_upper")],
                     template.joint_positions[jn.index("teeth_lower")], nose_t])
-    return _similarity(src, dst)
+    return similarity(src, dst)  # dst ~ s R src + t
 
 
 def crude_template_map(template, mh, *, iterations: int = 12, stiffness=(30.0, 1.0)):

@@ -7,6 +7,15 @@ from dataclasses import dataclass
 import numpy as np
 
 
+def compact(faces: np.ndarray, n_vertices: int) -> tuple[np.ndarray, np.ndarray]:
+    """(ids of the vertices ``faces`` use (U,), sorted; ``faces`` re-indexed into them): the
+    vertices no face references are dropped."""
+    used = np.unique(faces)
+    remap = np.full(int(n_vertices), -1, np.int64)
+    remap[used] = np.arange(len(used))
+    return used, remap[faces]
+
+
 def unique_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Undirected edges of ``faces (F, 3)``: ``(edges (E, 2) sorted pairs, counts (E,))``."""
     f = np.asarray(faces, dtype=np.int64)

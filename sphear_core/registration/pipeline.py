@@ -24,7 +24,7 @@ import numpy as np
 
 from sphear_core._checks import check_shape
 from sphear_core.errors import InputError, MeshError
-from sphear_core.ops.topology import manifold_report
+from sphear_core.ops.topology import compact, manifold_report
 from sphear_core.registration.projection import PROJECT_MODES, project_onto_scan
 
 log = logging.getLogger(__name__)
@@ -96,10 +96,8 @@ def prepare_scan(vertices, faces, *, name: str = "scan") -> tuple[np.ndarray, np
         F = F[lab == keep]
         notes.append(f"{n_comp} connected components; kept the largest ({comp_area[keep] / comp_area.sum():.1%} of the area)")
         log.warning("%s: %s", name, notes[-1])
-    used = np.unique(F)
-    remap = -np.ones(len(V), np.int64)
-    remap[used] = np.arange(len(used))
-    V, F = V[used], remap[F]
+    used, F = compact(F, len(V))
+    V = V[used]
     diag = float(np.linalg.norm(np.ptp(V, axis=0)))
     scale, unit = 1.0, "m"
     for factor, u in ((1.0, "m"), (0.1, "dm"), (0.01, "cm"), (0.001, "mm")):

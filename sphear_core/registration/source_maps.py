@@ -26,20 +26,23 @@ from pathlib import Path
 import numpy as np
 
 from sphear_core.ops.proximity import ExactSurfaceProjector as SurfaceProjector
+from sphear_core.ops.topology import compact
 from sphear_core.registration.prior import close_openings, outer_skin
 
 log = logging.getLogger(__name__)
 
 
-def ict_scan(ict):
-    """ICT's outer skin (face and head-and-neck), openings closed: what the registration sees, as (V, F)."""
-    tri_ids = ict.part_triangles("face", "head_and_neck")
-    tri = ict.triangles[tri_ids]
-    used = np.unique(tri)
-    remap = -np.ones(len(ict.vertices), np.int64)
-    remap[used] = np.arange(len(used))
-    V, F = close_openings(ict.vertices[used].astype(np.float64), remap[tri])
-    return V, F
+def _transform(M: np.ndarray, X) -> np.ndarray:
+    """Points (N, 3) under the (4, 4) homogeneous map ``M``."""
+    return np.asarray(X, np.float64) @ M[:3, :3].T + M[:3, 3]
+
+
+def ict_scan(ict, vertices: np.ndarray | None = None):
+    """ICT's outer skin (face and head-and-neck), openings closed: what the registration sees, as
+    (V, F); ``vertices`` (V_ict, 3) are a deformed ICT head's (default: ICT's neutral)."""
+    X = ict.vertices if vertices is None else vertices
+    used, F = compact(ict.triangles[ict.part_triangles("face", "head_and_neck")], len(X))
+    return close_openings(X[used].astype(np.float64), F)
 
 
 def mh_scan(mh, template=None):
@@ -56,7 +59,7 @@ def mh_scan(mh, template=None):
         from sphear_core.registration.pipeline import _components
 
         align = makehuman_alignment(template, mh)
-        X = np.asarray(mh.vertices, np.float64) @ align[:3, :3].T + align[:3, 3]
+        X = _transform(align, mh.vertices)
         cap = template.vertices[template.part_vertices("neck_cap")].astype(np.float64)
         c = cap.mean(0)
         n = np.linalg.svd(cap - c)[2][2]
@@ -65,10 +68,8 @@ def mh_scan(mh, template=None):
         tri = tri[(((X - c) @ n)[tri] > 0).all(1)]
         label = _components(tri, len(mh.vertices))  # per triangle, as prepare_scan keeps a scan's largest piece
         tri = tri[label == np.bincount(label).argmax()]
-    used = np.unique(tri)
-    remap = -np.ones(len(mh.vertices), np.int64)
-    remap[used] = np.arange(len(used))
-    return close_openings(mh.vertices[used].astype(np.float64), remap[tri])
+    used, F = compact(tri, len(mh.vertices))
+    return close_openings(mh.vertices[used].astype(np.float64), F)
 
 
 def project_map(points: np.ndarray, normals: np.ndarray, V: np.ndarray, tris: np.ndarray, tri_ids: np.ndarray):
@@ -86,7 +87,7 @@ def folded_faces(P: np.ndarray, rest: np.ndarray, faces: np.ndarray, align: np.n
     the same face of the template at rest (no identity turns a face of the head inside out), and
     collapsed when its area shrinks below ``min_area_ratio`` of the rest area.
     """
-    Q = P @ align[:3, :3].T + align[:3, 3]
+    Q = _transform(align, P)
     ok = np.isfinite(Q[faces]).all(axis=(1, 2))
     Qz = np.nan_to_num(Q)
     n1 = np.cross(Qz[faces[:, 1]] - Qz[faces[:, 0]], Qz[faces[:, 2]] - Qz[faces[:, 0]])
@@ -178,8 +179,8 @@ def build_maps(shared=None, *, steps: int = 6000, seed: int = 0, out: Path | Non
         rest = tpl.vertices[:n_skin].astype(np.float64)
         # everything in the template frame from here (barycentric coordinates do not change under a similarity)
         SV = np.asarray(SV, np.float64)
-        SVt = SV @ align[:3, :3].T + align[:3, 3]
-        R = (np.asarray(reg.vertices, np.float64) @ align[:3, :3].T + align[:3, 3])[:n_skin]
+        SVt = _transform(align, SV)
+        R = _transform(align, reg.vertices)[:n_skin]
         folds_registered = int(folded_faces(R, rest, skin_F, np.eye(4)).sum())
         if refine_iterations:
             R = nricp_deform(tpl, SurfaceProjector(SVt, ST[groups[0][1]]), R, outer_ids[outer_ids < n_skin],

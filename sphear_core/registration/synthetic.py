@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sphear_core.ops.topology import vertex_normals
+from sphear_core.ops.topology import compact, vertex_normals
 
 
 @dataclass(frozen=True)
@@ -73,11 +73,8 @@ def cut_holes(V: np.ndarray, F: np.ndarray, centres: np.ndarray, radius: float) 
     """Remove faces whose centroid lies within ``radius`` of any of ``centres`` (K, 3)."""
     c = V[F].mean(1)
     d = np.linalg.norm(c[:, None] - np.asarray(centres)[None], axis=2).min(1)
-    keep = F[d > radius]
-    used = np.unique(keep)
-    remap = -np.ones(len(V), np.int64)
-    remap[used] = np.arange(len(used))
-    return V[used], remap[keep]
+    used, keep = compact(F[d > radius], len(V))
+    return V[used], keep
 
 
 def make_target(ict, template, rng: np.random.Generator, *, name: str, expression: bool = False,
@@ -88,14 +85,9 @@ def make_target(ict, template, rng: np.random.Generator, *, name: str, expressio
     V_ict = ict_head(ict, w, expr)
     # scan-like: the outer skin only (a scanner sees closed eyes and lips, not the sockets),
     # with the neck, eye and mouth openings closed
-    from sphear_core.registration.prior import close_openings
+    from sphear_core.registration.source_maps import ict_scan
 
-    tri = ict.triangles[ict.part_triangles("face", "head_and_neck")]
-    used = np.unique(tri)
-    remap = -np.ones(len(V_ict), np.int64)
-    remap[used] = np.arange(len(used))
-    Vc, Fc = close_openings(V_ict[used].astype(np.float64), remap[tri])
-    U, G = retessellate(Vc, Fc, edge)
+    U, G = retessellate(*ict_scan(ict, V_ict), edge)
     info = {"identity_weights": w.tolist(), "expression": expr, "variant": variant, "edge_m": edge}
     if variant == "noise":
         U = U + rng.normal(0.0, noise_m, U.shape)

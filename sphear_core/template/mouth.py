@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sphear_core.ops.topology import boundary_loops
+from sphear_core.ops.topology import boundary_loops, compact
 from sphear_core.template.procedural import PartMesh, sweep
 from sphear_core.template.sources import IctFaceKit
 
@@ -49,10 +49,8 @@ def _components(V, F):
 def _cut_and_cap(V, F, keep):
     """Keep faces whose vertices all satisfy ``keep``; close each hole with a centroid fan."""
     fk = F[keep[F].all(1)]
-    used = np.unique(fk)
-    remap = -np.ones(len(V), np.int64)
-    remap[used] = np.arange(len(used))
-    V2, F2 = V[used], remap[fk]
+    used, F2 = compact(fk, len(V))
+    V2 = V[used]
     caps = []
     for loop in boundary_loops(F2):
         c = len(V2) + len(caps)
@@ -72,10 +70,8 @@ def build_teeth(ict: IctFaceKit) -> list[Tooth]:
     teeth = []
     for comp in _components(V, tri):
         F = tri[comp]
-        used = np.unique(F)
-        remap = -np.ones(len(V), np.int64)
-        remap[used] = np.arange(len(used))
-        tv, tf = V[used], remap[F]
+        used, tf = compact(F, len(V))
+        tv = V[used]
         upper = tv[:, 1].mean() > occlusal
         y = tv[:, 1]
         length = float(np.ptp(y))

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sphear_core.ops.proximity import SurfaceProjector
-from sphear_core.ops.topology import face_normals, manifold_report, vertex_normals
+from sphear_core.ops.topology import compact, face_normals, manifold_report, vertex_normals
 
 log = logging.getLogger(__name__)
 
@@ -107,11 +107,8 @@ def graded_remesh(V: np.ndarray, F: np.ndarray, face_label: np.ndarray, sizing: 
             continue
         sub_f = G[coarse]
         keep_f = G[~coarse]
-        used = np.unique(sub_f)
-        remap = -np.ones(len(U), np.int64)
-        remap[used] = np.arange(len(used))
+        used, sub_g = compact(sub_f, len(U))
         sub_v = U[used]
-        sub_g = remap[sub_f]
         fe_sub = feature_edges_between_labels(sub_g, lab[coarse], ignore_label_pairs)
         kept = _find_points(sub_v, keep_pts)
         R, RG = _remesh(sub_v, sub_g, level, fe_sub, iterations, kept[kept >= 0])
@@ -159,10 +156,8 @@ def graded_remesh(V: np.ndarray, F: np.ndarray, face_label: np.ndarray, sizing: 
 
 
 def _drop_unreferenced(U, G):
-    used = np.unique(G)
-    remap = -np.ones(len(U), np.int64)
-    remap[used] = np.arange(len(used))
-    return U[used], remap[G]
+    used, G = compact(G, len(U))
+    return U[used], G
 
 
 def flipped_faces(U: np.ndarray, G: np.ndarray, src: SurfaceProjector, min_dot: float = 0.2) -> np.ndarray:

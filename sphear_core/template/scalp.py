@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sphear_core.ops.topology import boundary_loops
+from sphear_core.ops.topology import boundary_loops, compact
 
 
 def mean_value_weights(V: np.ndarray, F: np.ndarray):
@@ -67,10 +67,7 @@ def parametrize_scalp(V: np.ndarray, F_scalp: np.ndarray, front=None) -> tuple[n
     from scipy.sparse.linalg import spsolve
 
     del front
-    used = np.unique(F_scalp)
-    remap = -np.ones(len(V), np.int64)
-    remap[used] = np.arange(len(used))
-    F = remap[F_scalp]
+    used, F = compact(F_scalp, len(V))
     P = np.asarray(V, np.float64)[used]
     loops = boundary_loops(F)
     if len(loops) != 1:

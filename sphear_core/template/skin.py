@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from sphear_core.ops.topology import boundary_loops
+from sphear_core.ops.topology import boundary_loops, compact
 from sphear_core.template.remesh import RemeshResult, graded_remesh
 from sphear_core.template.sources import IctFaceKit
 
@@ -48,10 +48,7 @@ class SourceSkin:
 def source_skin(ict: IctFaceKit) -> SourceSkin:
     """ICT's skin parts as one surface, capped at the neck (closed, genus 0)."""
     tri = ict.part_triangles(*SOURCE_PARTS)
-    used = np.unique(ict.triangles[tri])
-    remap = -np.ones(len(ict.vertices), np.int64)
-    remap[used] = np.arange(len(used))
-    F = remap[ict.triangles[tri]]
+    used, F = compact(ict.triangles[tri], len(ict.vertices))
     label = np.searchsorted([ict.part_names.index(p) for p in SOURCE_PARTS], ict.triangle_part[tri])
     loops = boundary_loops(F)
     if len(loops) != 1:
