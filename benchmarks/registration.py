@@ -140,14 +140,17 @@ def run_target(template, ict, idx, variant, expression, args, cache: Path) -> di
     # before the SR vertices were saved have none and keep their methods)
     add = [m for m in DERIVED if done is not None and m in args.methods and m not in done["methods"]
            and (cache / f"{name}_sr.npy").is_file()]
-    if done is not None and not add or args.collect_only:
+    # a finished target without a requested method of its own (e.g. its SR result was removed to
+    # rerun SR with other settings) gets that method computed; the others are kept
+    missing = [] if done is None else [m for m in args.methods if m not in DERIVED and m not in done["methods"]]
+    if done is not None and not add and not missing or args.collect_only:
         return done
     lock = cache / f"{name}.lock"
     if not _claim(lock):
         print(f"  {name}: being computed by another process, skipped here", flush=True)
         return None
     try:
-        if add:
+        if add and not missing:
             tgt = _target(template, ict, idx, variant, expression, name)
             R = np.load(cache / f"{name}_sr.npy").astype(np.float64)
             for m in add:
@@ -155,7 +158,7 @@ def run_target(template, ict, idx, variant, expression, args, cache: Path) -> di
                 print(f"  {name} {m:10s} corr(face) {done['methods'][m]['corr_face_mean']:.3f} mm", flush=True)
             _write_json(out, done)
             return done
-        return _run_target(template, ict, idx, variant, expression, args, name, out)
+        return _run_target(template, ict, idx, variant, expression, args, name, out, done)
     finally:
         lock.unlink(missing_ok=True)
 
@@ -218,13 +221,20 @@ def _derived(method: str, template, R_sr, tgt, sr_metrics: dict) -> dict:
     return m
 
 
+def _sr_options(args) -> dict:
+    """SR training options the command line sets (left out: register()'s defaults)."""
+    opts = {"adaptive_sampling": args.adaptive, "lr_warmup": args.lr_warmup}
+    return {k: v for k, v in opts.items() if v is not None}
+
+
 def _write_json(path: Path, obj) -> None:
     tmp = path.with_name(f".{path.name}.{os.getpid()}")
     tmp.write_text(json.dumps(obj))
     os.replace(tmp, path)
 
 
-def _run_target(template, ict, idx, variant, expression, args, name: str, out: Path) -> dict:
+def _run_target(template, ict, idx, variant, expression, args, name: str, out: Path, done: dict | None = None) -> dict:
+    """Compute a target's methods (those not already in ``done``, a cached result being completed)."""
     from sphear_core.registration.pipeline import register, scan_landmarks_auto
 
     seed = _seed(idx, variant, expression)
@@ -260,14 +270,16 @@ def _run_target(template, ict, idx, variant, expression, args, name: str, out: P
     ok = np.isfinite(P).all(1)
     ok[468:] = False
     Pm = np.where(ok[:, None], P, np.nan)
+    if done is not None:
+        result["methods"] = dict(done["methods"])
     for method in args.methods:
-        if method in DERIVED:
-            continue  # derived from sr below
+        if method in DERIVED or method in result["methods"]:
+            continue  # derived from sr below, or already computed
         t0 = time.time()
         if method == "sr":
             reg = register(tgt.vertices, tgt.faces, landmarks=P, steps=args.steps, seed=seed, project="none",
                            refine_iterations=0,
-                           prior=None if args.no_prior else "default", w_def=args.w_def,
+                           prior=None if args.no_prior else "default", w_def=args.w_def, **_sr_options(args),
                            template_landmarks="facemesh" if args.landmarks == "auto"
                            and args.template_landmarks == "facemesh" else "defined")
             R = reg.vertices
@@ -347,6 +359,10 @@ def main(argv=None) -> int:
     ap.add_argument("--refine-steps", type=int, default=1000, help="A.1 embedding steps for --refine embedding")
     ap.add_argument("--w-def", type=float, default=1e-4, help="SR deformation-smoothness weight (train.py; 0 = paper)")
     ap.add_argument("--no-prior", action="store_true", help="train from scratch (the paper's setting)")
+    ap.add_argument("--adaptive", type=float, default=None,
+                    help="SR error-driven sampling fraction (default: register()'s, 0.25; 0 = paper)")
+    ap.add_argument("--lr-warmup", type=int, default=None,
+                    help="SR learning-rate warm-up steps (default: register()'s, min(500, steps/4); 0 = paper)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--collect-only", action="store_true",
                     help="compute nothing: table, JSON and heat-maps from the targets already finished")
@@ -486,6 +502,7 @@ def main(argv=None) -> int:
             "template_landmarks": args.template_landmarks, "w_def": args.w_def,
             "template_landmark_max_offset_mm": None if args.all_template_landmarks else 10.0,
             "refine_steps": args.refine_steps, "prior": not args.no_prior,
+            "sr_options": _sr_options(args) or "register() defaults",
             # the detector renders' lighting, per target (those from before it was recorded had the
             # renderer's default upper-left key and right fill)
             "landmark_lights": dict(Counter(r["landmarks"].get("lights", OLD_LIGHTS) for r in results)),

@@ -126,6 +126,13 @@ def cmd_register(args) -> int:
               refine_landmarks="none" if args.no_refine else args.refine,
               template_landmarks=args.template_landmarks, project=args.project,
               refine_iterations=args.refine_iterations)
+    if args.adaptive is not None:
+        kw["adaptive_sampling"] = args.adaptive
+    if args.lr_warmup is not None:
+        kw["lr_warmup"] = args.lr_warmup
+    if args.paper:
+        # the paper's registration: from random weights, its loss and sampling, R = g(f(V_t, c_t), c_s) as it is
+        kw.update(prior=None, w_def=0.0, adaptive_sampling=0.0, lr_warmup=0, refine_iterations=0, project="none")
     if scan.is_dir():
         n = sum(1 for p in scan.iterdir() if p.suffix.lower() in SCAN_SUFFIXES)
         print(f"registering {n} scans from {scan} into {args.out} (finished ones are skipped)")
@@ -207,6 +214,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="rounds of non-rigid ICP from the registration before the projection (default 12; not "
                         "in the paper: takes out the embedding's local folds and blur; 0 with --project none "
                         "gives the paper's R = g(f(V_t, c_t), c_s))")
+    p.add_argument("--adaptive", type=float, default=None,
+                   help="fraction of each step's surface samples drawn where the error is (default 0.25; not in "
+                        "the paper, 0 = its plain area-uniform sampling)")
+    p.add_argument("--lr-warmup", type=int, default=None,
+                   help="linear learning-rate warm-up steps (default min(500, steps/4); not in the paper, 0 = none)")
+    p.add_argument("--paper", action="store_true",
+                   help="the paper's registration exactly: random initial weights (no template prior), its loss "
+                        "(no deformation term), plain sampling, no warm-up, no ICP refinement, no projection; "
+                        "overrides the options above")
     p.set_defaults(func=cmd_register)
     for name, target, fn, text in (("data", "geometry", "make_data_main", "make a model's training data"),
                                    ("train", "geometry", "train_geometry_main", "train a model component"),

@@ -345,3 +345,42 @@ def test_register_refuses_bad_refine_iterations_before_training(template):
     for bad in (-1, 2.5, True):
         with pytest.raises(InputError, match="refine_iterations"):
             register(V, F, template=template, landmarks=np.zeros((478, 3)), refine_iterations=bad, steps=1)
+
+
+def test_register_trains_with_its_documented_defaults_and_takes_overrides(template):
+    """register() departs from the paper's training where not told otherwise (w_def, error-driven
+    sampling, lr warm-up capped at a quarter of the run); each is recorded and can be overridden."""
+    from sphear_core.registration.pipeline import ADAPTIVE_SAMPLING, LR_WARMUP_MAX, W_DEF, register
+
+    V = template.vertices[: template.n_skin_vertices].astype(np.float64)
+    F = template.faces[template.skin_faces]
+    P = template.landmark_points(template.vertices, "478").astype(np.float64)
+    kw = dict(template=template, landmarks=P, prior=None, project="none", refine_iterations=0)
+    cfg = register(V, F, steps=12, **kw).embedding.info["config"]
+    assert (cfg["w_def"], cfg["adaptive_sampling"], cfg["lr_warmup"]) == (W_DEF, ADAPTIVE_SAMPLING, 3)
+    assert 0 < ADAPTIVE_SAMPLING < 1 and LR_WARMUP_MAX == 500
+    cfg = register(V, F, steps=12, w_def=0.0, adaptive_sampling=0.0, lr_warmup=0, **kw).embedding.info["config"]
+    assert (cfg["w_def"], cfg["adaptive_sampling"], cfg["lr_warmup"]) == (0.0, 0.0, 0)
+
+
+def test_register_cli_paper_mode_and_training_overrides(tmp_path, template):
+    """``sphear register --paper`` trains and registers as the paper does; --adaptive and
+    --lr-warmup reach the training; both are recorded with the results."""
+    from sphear_core.cli import main
+    from sphear_core.io.mesh import save_mesh
+    from sphear_core.registration.embedding import PairEmbedding
+
+    V = template.vertices[: template.n_skin_vertices].astype(np.float64)
+    save_mesh(tmp_path / "head.ply", V, template.faces[template.skin_faces])
+    np.save(tmp_path / "lm.npy", template.landmark_points(template.vertices, "478").astype(np.float64))
+    base = ["register", "--scan", str(tmp_path / "head.ply"), "--landmarks", str(tmp_path / "lm.npy"), "--steps", "8"]
+    assert main(base + ["--out", str(tmp_path / "paper"), "--paper", "--adaptive", "0.5"]) == 0
+    m = json.loads((tmp_path / "paper" / "metrics.json").read_text())
+    assert not m["warm_start"] and m["refine_iterations"] == 0 and m["projection"] is None
+    cfg = PairEmbedding.load(tmp_path / "paper" / "embedding.npz").info["config"]
+    assert (cfg["w_def"], cfg["adaptive_sampling"], cfg["lr_warmup"]) == (0.0, 0.0, 0)
+    assert main(base + ["--out", str(tmp_path / "opts"), "--adaptive", "0.5", "--lr-warmup", "3",
+                        "--refine-iterations", "0"]) == 0
+    cfg = PairEmbedding.load(tmp_path / "opts" / "embedding.npz").info["config"]
+    assert (cfg["adaptive_sampling"], cfg["lr_warmup"]) == (0.5, 3) and cfg["w_def"] > 0
+    assert json.loads((tmp_path / "opts" / "metrics.json").read_text())["warm_start"]
