@@ -387,7 +387,7 @@ def main(argv=None) -> int:
         for variant in args.variants:
             for expression in (False,) if variant.startswith("mh_") else (False, True):
                 r = run_target(template, ict, i, variant, expression, args, cache)
-                if r is not None:
+                if r is not None and r["methods"]:  # (none yet: a cached target whose methods were removed)
                     results.append(r)
     n_wanted = args.n * sum(1 if v.startswith("mh_") else 2 for v in args.variants)
     print(f"{len(results)} of {n_wanted} targets finished")
