@@ -131,8 +131,10 @@ def cmd_register(args) -> int:
     if args.lr_warmup is not None:
         kw["lr_warmup"] = args.lr_warmup
     if args.paper:
-        # the paper's registration: from random weights, its loss and sampling, R = g(f(V_t, c_t), c_s) as it is
-        kw.update(prior=None, w_def=0.0, adaptive_sampling=0.0, lr_warmup=0, refine_iterations=0, project="none")
+        # the paper's registration: auto landmarks refined through the scan's embedding (eq. 7) against the
+        # template's defined points, training from random weights with its loss and sampling, R as it is
+        kw.update(prior=None, w_def=0.0, adaptive_sampling=0.0, lr_warmup=0, refine_iterations=0, project="none",
+                  refine_landmarks="embedding", template_landmarks="defined")
     if scan.is_dir():
         n = sum(1 for p in scan.iterdir() if p.suffix.lower() in SCAN_SUFFIXES)
         print(f"registering {n} scans from {scan} into {args.out} (finished ones are skipped)")
@@ -220,9 +222,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr-warmup", type=int, default=None,
                    help="linear learning-rate warm-up steps (default min(500, steps/4); not in the paper, 0 = none)")
     p.add_argument("--paper", action="store_true",
-                   help="the paper's registration exactly: random initial weights (no template prior), its loss "
-                        "(no deformation term), plain sampling, no warm-up, no ICP refinement, no projection; "
-                        "overrides the options above")
+                   help="the paper's registration exactly: auto landmarks refined through the scan's embedding "
+                        "(eq. 7) and matched to the template's defined points, random initial weights (no template "
+                        "prior), its loss (no deformation term), plain sampling, no warm-up, no ICP refinement, no "
+                        "projection; overrides the options above")
     p.set_defaults(func=cmd_register)
     for name, target, fn, text in (("data", "geometry", "make_data_main", "make a model's training data"),
                                    ("train", "geometry", "train_geometry_main", "train a model component"),
