@@ -37,8 +37,9 @@ hundred steps collapse (L_reg 1e1 -> 1e10 while L_rec returns to its starting va
 the sample draws. A.1 on the ICT head with 1024 samples: seed 0's draws train smoothly; another
 draw of the same distribution collapsed by step 200 (the divergence guard restored the weights
 and halved the lr at step 600); with ``lr_warmup=500`` the same draws trained smoothly, and on
-seed 0 it ends where no warm-up does (0.301 vs 0.293 mm, 10k steps). The default stays 0, the
-setting every committed benchmark used. ``adaptive_sampling`` (:class:`FaceErrorSampler`):
+seed 0 it ends where no warm-up does (0.301 vs 0.293 mm, 10k steps). ``TrainConfig``'s default
+stays 0 (``fit_single``, ``fit_pair``, the A.1 benchmark); ``register()`` warms up by default
+(``pipeline.LR_WARMUP_MAX``), as it samples by error (``pipeline.ADAPTIVE_SAMPLING``). ``adaptive_sampling`` (:class:`FaceErrorSampler`):
 a quarter of the samples drawn where the error is took the same run from 0.301 to 0.239 mm mean
 (p99 2.54 -> 1.64 mm, normals 6.7 -> 5.2 deg; ``benchmarks/registration_a1.py``). For registration, the first-layer omega0 sets how far
 a landmark's pull reaches: on a sphere -> ellipsoid pair with 40 landmarks, omega0 5 / 10 / 30
@@ -68,7 +69,7 @@ from sphear_core.registration.embedding import (
     surface_normalization,
     truncated_normal_codes,
 )
-from sphear_core.registration.losses import lmks_loss, lr_schedule, rec_loss, reg_loss, w_reg_schedule
+from sphear_core.registration.losses import lmks_loss, lr_schedule, rec_residual, reg_loss, w_reg_schedule
 from sphear_core.registration.sampling import TorchSurfaceSampler, check_mesh, sample_sphere_torch
 from sphear_core.registration.siren import Modulation, hessian_frobenius_sq
 
@@ -352,6 +353,7 @@ class PairTrainer(_Trainer):
         if self.adaptive is None:
             X_t = self.sampler_t.sample(n, self.gen).points
             X_s = self.sampler_s.sample(n, self.gen).points
+            n_uniform = n
         else:
             (X_t, face_t, n_uniform), (X_s, face_s, _) = (a.sample(n, self.gen, k) for a in self.adaptive)
         # both surfaces in one batch: points (2, N, 3), modulations (2, 1, D)
@@ -360,15 +362,12 @@ class PairTrainer(_Trainer):
         y = self.module.encode_with(torch.stack([torch.cat([X_t, self.P_t]), torch.cat([X_s, self.P_s])]), mod_e)
         y_surf, q = torch.split(y, [n, L], dim=1)
         X = torch.stack([X_t, X_s])
-        if self.adaptive is None:
-            l_rec = rec_loss(X, self.module.decode_with(y_surf, mod_d))
-            self._last_rec = l_rec.detach()
-        else:
-            residual = (X - self.module.decode_with(y_surf, mod_d)).norm(dim=-1)  # (2, n)
+        residual = rec_residual(X, self.module.decode_with(y_surf, mod_d))  # (2, n)
+        if self.adaptive is not None:
             for a, face, r in zip(self.adaptive, (face_t, face_s), residual, strict=True):
                 a.update(face, r)
-            l_rec = residual.mean()
-            self._last_rec = residual[:, :n_uniform].detach().mean()
+        l_rec = residual.mean()  # L_rec
+        self._last_rec = residual[:, :n_uniform].detach().mean()  # the area-uniform part, which the guard watches
         l_lmks = lmks_loss(q[0], q[1])
         w_reg = w_reg_schedule(k, cfg.steps, cfg.w_reg_start, cfg.w_reg_end)
         loss = l_rec + cfg.w_lmks * l_lmks
@@ -421,15 +420,14 @@ class SurfaceTrainer(_Trainer):
     def step(self, return_losses: bool = False) -> dict[str, float] | None:
         cfg, k = self.cfg, self.step_index
         if self.adaptive is None:
-            X = self.sampler.sample(cfg.n_surface, self.gen).points
-            l_rec = rec_loss(X, self.module.decode_with(self.module.encode_with(X, None), None))
-            self._last_rec = l_rec.detach()
+            X, n_uniform = self.sampler.sample(cfg.n_surface, self.gen).points, cfg.n_surface
         else:
             X, face, n_uniform = self.adaptive.sample(cfg.n_surface, self.gen, k)
-            residual = (X - self.module.decode_with(self.module.encode_with(X, None), None)).norm(dim=-1)
+        residual = rec_residual(X, self.module.decode_with(self.module.encode_with(X, None), None))
+        if self.adaptive is not None:
             self.adaptive.update(face, residual)
-            l_rec = residual.mean()
-            self._last_rec = residual[:n_uniform].detach().mean()  # the area-uniform part: comparable to the paper's
+        l_rec = residual.mean()  # L_rec
+        self._last_rec = residual[:n_uniform].detach().mean()  # the area-uniform part: comparable to the paper's
         w_reg = w_reg_schedule(k, cfg.steps, cfg.w_reg_start, cfg.w_reg_end)
         Y = sample_sphere_torch(cfg.n_sphere, self.gen, device=self.device).unsqueeze(0)
         l_reg = self._reg(Y, None, k)
