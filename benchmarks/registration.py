@@ -38,6 +38,7 @@ sys.path.insert(0, str(ROOT))
 from sphear_core.landmarks.multiview import LANDMARK_LIGHTS  # noqa: E402
 from sphear_core.ops.proximity import ExactSurfaceProjector as SurfaceProjector  # noqa: E402
 from sphear_core.registration import baselines  # noqa: E402
+from sphear_core.registration.pipeline import ADAPTIVE_SAMPLING, LR_WARMUP_MAX, W_DEF  # noqa: E402
 from sphear_core.registration.synthetic import make_mh_target, make_target  # noqa: E402
 from sphear_core.template.sources import load_ict  # noqa: E402
 from sphear_core.template.template import load_template  # noqa: E402
@@ -357,12 +358,13 @@ def main(argv=None) -> int:
     ap.add_argument("--all-template-landmarks", action="store_true",
                     help="keep the FaceMesh template points that are > 10 mm from their definition")
     ap.add_argument("--refine-steps", type=int, default=1000, help="A.1 embedding steps for --refine embedding")
-    ap.add_argument("--w-def", type=float, default=1e-4, help="SR deformation-smoothness weight (train.py; 0 = paper)")
+    ap.add_argument("--w-def", type=float, default=W_DEF,
+                    help=f"SR deformation-smoothness weight (train.py; default register()'s, {W_DEF}; 0 = paper)")
     ap.add_argument("--no-prior", action="store_true", help="train from scratch (the paper's setting)")
     ap.add_argument("--adaptive", type=float, default=None,
-                    help="SR error-driven sampling fraction (default: register()'s, 0.25; 0 = paper)")
+                    help=f"SR error-driven sampling fraction (default: register()'s, {ADAPTIVE_SAMPLING}; 0 = paper)")
     ap.add_argument("--lr-warmup", type=int, default=None,
-                    help="SR learning-rate warm-up steps (default: register()'s, min(500, steps/4); 0 = paper)")
+                    help=f"SR learning-rate warm-up steps (default: register()'s, min({LR_WARMUP_MAX}, steps/4); 0 = paper)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--collect-only", action="store_true",
                     help="compute nothing: table, JSON and heat-maps from the targets already finished")

@@ -171,6 +171,9 @@ def _forward(fn_name: str):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    # register's defaults, for the help (the module imports numpy only)
+    from sphear_core.registration.pipeline import ADAPTIVE_SAMPLING, LR_WARMUP_MAX, REFINE_ITERATIONS
+
     ap = argparse.ArgumentParser(prog="sphear", description="SPHEAR: a complete statistical 3D head model")
     ap.add_argument("-v", "--verbose", action="store_true", help="log progress")
     ap.add_argument("--version", action="version", version=f"sphear {sphear_core.__version__}")
@@ -212,15 +215,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--project", default="scan", choices=("scan", "none"),
                    help="snap the result onto the scan where it is within 2 mm (default), or keep the "
                         "embedding's surface as it is")
-    p.add_argument("--refine-iterations", type=int, default=12,
-                   help="rounds of non-rigid ICP from the registration before the projection (default 12; not "
-                        "in the paper: takes out the embedding's local folds and blur; 0 with --project none "
-                        "gives the paper's R = g(f(V_t, c_t), c_s))")
+    p.add_argument("--refine-iterations", type=int, default=REFINE_ITERATIONS,
+                   help=f"rounds of non-rigid ICP from the registration before the projection (default "
+                        f"{REFINE_ITERATIONS}; not in the paper: takes out the embedding's local folds and blur; 0 "
+                        "with --project none gives the paper's R = g(f(V_t, c_t), c_s))")
     p.add_argument("--adaptive", type=float, default=None,
-                   help="fraction of each step's surface samples drawn where the error is (default 0.25; not in "
-                        "the paper, 0 = its plain area-uniform sampling)")
+                   help=f"fraction of each step's surface samples drawn where the error is (default "
+                        f"{ADAPTIVE_SAMPLING}; not in the paper, 0 = its plain area-uniform sampling)")
     p.add_argument("--lr-warmup", type=int, default=None,
-                   help="linear learning-rate warm-up steps (default min(500, steps/4); not in the paper, 0 = none)")
+                   help=f"linear learning-rate warm-up steps (default min({LR_WARMUP_MAX}, steps/4); not in the "
+                        "paper, 0 = none)")
     p.add_argument("--paper", action="store_true",
                    help="the paper's registration exactly: auto landmarks refined through the scan's embedding "
                         "(eq. 7) and matched to the template's defined points, random initial weights (no template "

@@ -384,3 +384,13 @@ def test_register_cli_paper_mode_and_training_overrides(tmp_path, template):
     cfg = PairEmbedding.load(tmp_path / "opts" / "embedding.npz").info["config"]
     assert (cfg["adaptive_sampling"], cfg["lr_warmup"]) == (0.5, 3) and cfg["w_def"] > 0
     assert json.loads((tmp_path / "opts" / "metrics.json").read_text())["warm_start"]
+
+
+def test_register_cli_defaults_are_register_defaults():
+    """The CLI leaves the training options to register() and takes its refinement rounds from it."""
+    from sphear_core.cli import build_parser
+    from sphear_core.registration.pipeline import REFINE_ITERATIONS
+
+    a = build_parser().parse_args(["register", "--scan", "s.ply", "--out", "o"])
+    assert a.refine_iterations == REFINE_ITERATIONS and a.adaptive is None and a.lr_warmup is None
+    assert a.steps == 10000 and a.project == "scan"
