@@ -137,6 +137,9 @@ def run_target(template, ict, idx, variant, expression, args, cache: Path) -> di
     name = f"{variant}_{'expr' if expression else 'neutral'}_{idx:02d}"
     out = cache / f"{name}.json"
     done = json.loads(out.read_text()) if out.is_file() else None
+    if done is not None and done["landmarks"].get("dropped_groups", []) != list(args.drop_landmarks):
+        raise SystemExit(f"{out}: cached with landmark groups {done['landmarks'].get('dropped_groups', [])} left "
+                         f"out, not {list(args.drop_landmarks)}; use another --out")
     # a finished target without a derived method gets it from its saved SR result (targets from
     # before the SR vertices were saved have none and keep their methods)
     add = [m for m in DERIVED if done is not None and m in args.methods and m not in done["methods"]
@@ -260,6 +263,11 @@ def _run_target(template, ict, idx, variant, expression, args, name: str, out: P
             face, bary = template.landmarks478
     t_lm = time.time() - t0
     lm_info["lights"] = LANDMARK_LIGHTS
+    if args.drop_landmarks:  # left out for every method (an ablation of the landmark groups)
+        drop = sorted({i for g in args.drop_landmarks for i in template.landmark_groups[g]})
+        P = P.copy()
+        P[drop] = np.nan
+        lm_info["dropped_groups"] = list(args.drop_landmarks)
     # the ground truth of the landmarks the template side uses (defined, or as FaceMesh sees them)
     lm_gt = gt_landmarks(template, tgt, face, bary)
     result = {"name": name, "variant": variant, "expression": expression, "info": tgt.info,
@@ -347,6 +355,7 @@ def main(argv=None) -> int:
     ap.add_argument("--n", type=int, default=5, help="targets per variant and expression state (neutral/expr)")
     ap.add_argument("--variants", nargs="+", default=["clean", "noise", "holes"], choices=VARIANTS,
                     help="ICT-FaceKit clean / noise / holes; MakeHuman mh_clean / mh_noise (neutral only)")
+    ap.add_argument("--start", type=int, default=0, help="first target index (targets start .. start + n - 1)")
     ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     ap.add_argument("--steps", type=int, default=3000, help="spherical registration steps")
     ap.add_argument("--landmarks", default="auto", choices=("auto", "gt"),
@@ -365,6 +374,9 @@ def main(argv=None) -> int:
                     help=f"SR error-driven sampling fraction (default: register()'s, {ADAPTIVE_SAMPLING}; 0 = paper)")
     ap.add_argument("--lr-warmup", type=int, default=None,
                     help=f"SR learning-rate warm-up steps (default: register()'s, min({LR_WARMUP_MAX}, steps/4); 0 = paper)")
+    ap.add_argument("--drop-landmarks", nargs="+", default=[], metavar="GROUP",
+                    help="leave these template landmark groups (e.g. face_oval) out for every method; use a "
+                         "cache of its own, since cached targets keep the landmarks they were computed with")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--collect-only", action="store_true",
                     help="compute nothing: table, JSON and heat-maps from the targets already finished")
@@ -382,10 +394,13 @@ def main(argv=None) -> int:
     cache = out / "targets"
     cache.mkdir(parents=True, exist_ok=True)
     template, ict = load_template(), load_ict()
+    bad = sorted(set(args.drop_landmarks) - set(template.landmark_groups))
+    if bad:
+        ap.error(f"unknown landmark groups {bad}; the template has {sorted(template.landmark_groups)}")
     results = []
     # index-major order: a run stopped early (or several processes sharing the cache) leaves every
     # variant with about the same number of finished targets
-    for i in range(args.n):
+    for i in range(args.start, args.start + args.n):
         for variant in args.variants:
             for expression in (False,) if variant.startswith("mh_") else (False, True):
                 r = run_target(template, ict, i, variant, expression, args, cache)
@@ -504,6 +519,7 @@ def main(argv=None) -> int:
             "template_landmarks": args.template_landmarks, "w_def": args.w_def,
             "template_landmark_max_offset_mm": None if args.all_template_landmarks else 10.0,
             "refine_steps": args.refine_steps, "prior": not args.no_prior,
+            "dropped_landmark_groups": args.drop_landmarks, "first_target": args.start,
             "sr_options": _sr_options(args) or "register() defaults",
             # the detector renders' lighting, per target (those from before it was recorded had the
             # renderer's default upper-left key and right fill)
