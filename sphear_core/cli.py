@@ -171,7 +171,7 @@ def _forward(fn_name: str):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    # register's defaults, for the help (the module imports numpy only)
+    # register()'s defaults, for the help (a light import: numpy, no torch)
     from sphear_core.registration.pipeline import ADAPTIVE_SAMPLING, LR_WARMUP_MAX, REFINE_ITERATIONS
 
     ap = argparse.ArgumentParser(prog="sphear", description="SPHEAR: a complete statistical 3D head model")
