@@ -152,7 +152,8 @@ def cmd_register(args) -> int:
     bar.close()
     m = reg.metrics
     print(f"wrote {args.out}: template->scan {m['template_to_scan_mm']['mean']:.3f} mm, "
-          f"scan->template {m['scan_to_template_mm']['mean']:.3f} mm, {m['seconds']:.0f} s")
+          f"scan->template {m['scan_to_template_mm']['mean']:.3f} mm (median {m['scan_to_template_mm']['median']:.3f}; "
+          f"to the whole written mesh {m['scan_to_written_mesh_mm']['mean']:.3f}), {m['seconds']:.0f} s")
     for note in reg.report.notes:
         print(f"  note: {note}")
     return 0

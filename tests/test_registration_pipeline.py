@@ -170,6 +170,8 @@ def test_register_folder_is_resumable(tmp_path, template):
         # projected onto the scan by default; the embedding's own fit is reported beside it
         assert m["projection"]["snapped"] + m["projection"]["extended"] > 0
         assert m["template_to_scan_mm"]["mean"] <= m["embedding_template_to_scan_mm"]["mean"] + 1e-6
+        # the written mesh holds the outer skin and more: no scan point is farther from it
+        assert m["scan_to_written_mesh_mm"]["mean"] <= m["scan_to_template_mm"]["mean"] + 1e-6
     (out / "head1" / "metrics.json").unlink()  # as if killed before finishing head1
     rows = register_folder(scans, out, **kw)
     assert rows[0]["status"].startswith("skipped") and rows[1]["status"] == "ok"

@@ -405,7 +405,10 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
         "scan": name, "steps": steps, "seed": seed, "device": str(device), "warm_start": warm is not None,
         "seconds": round(time.time() - t0, 2),
         "landmarks": {**lm_info, "used": int(use.sum())},
-        "template_to_scan_mm": _mm(d_t2s), "scan_to_template_mm": _mm(d_s2t), **fit,
+        "template_to_scan_mm": _mm(d_t2s), "scan_to_template_mm": _mm(d_s2t),
+        # the same scan points against the whole written mesh: the outer skin above leaves out the
+        # sockets and the neck cap, so a scan's bottom (below the neck) counts as error there
+        "scan_to_written_mesh_mm": _mm(_surface_distance(R, skin_F, s2t_points)), **fit,
         "projection": proj_report.to_dict() if proj_report is not None else None,
         "refine_iterations": int(refine_iterations),
         "scan_report": {k: v for k, v in rep.__dict__.items()},
