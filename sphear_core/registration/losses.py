@@ -17,15 +17,11 @@ W_REG_END = 1e-7
 
 
 def rec_residual(x: torch.Tensor, x_rec: torch.Tensor) -> torch.Tensor:
-    """Per-point reconstruction residual ||x - x_rec||_2. x, x_rec: (..., 3) -> (...)."""
+    """Per-point reconstruction residual ||x - x_rec||_2; L_rec is its mean (the trainers also feed
+    it to the error-driven sampler). x, x_rec: (..., 3) -> (...)."""
     if x.shape != x_rec.shape:
-        raise ShapeError(f"rec_loss: shapes differ, {tuple(x.shape)} vs {tuple(x_rec.shape)}")
+        raise ShapeError(f"rec_residual: shapes differ, {tuple(x.shape)} vs {tuple(x_rec.shape)}")
     return (x - x_rec).norm(dim=-1)
-
-
-def rec_loss(x: torch.Tensor, x_rec: torch.Tensor) -> torch.Tensor:
-    """L_rec: mean over points of ||x - x_rec||_2. x, x_rec: (..., 3) -> scalar."""
-    return rec_residual(x, x_rec).mean()
 
 
 def lmks_loss(q_t: torch.Tensor, q_s: torch.Tensor) -> torch.Tensor:
