@@ -340,6 +340,34 @@ def test_nricp_refinement_unfolds_a_registration_and_keeps_off_hole_rims(templat
         refine_nricp(template, ids, scan, scan, G, sim, iterations=-1)
 
 
+def test_nricp_refinement_covers_a_dent_the_closest_points_alone_span(template):
+    """A scan of the template with a 4 mm dent at the jaw line: template-to-scan closest points
+    alone leave the skin spanning the dent; the coverage term pulls it in."""
+    import trimesh
+
+    from sphear_core.ops.proximity import ExactSurfaceProjector
+    from sphear_core.ops.topology import vertex_normals
+    from sphear_core.registration.baselines import Similarity
+    from sphear_core.registration.pipeline import refine_nricp
+    from sphear_core.registration.prior import outer_skin
+
+    ns = template.n_skin_vertices
+    rest = template.vertices[:ns].astype(np.float64)
+    F = template.faces[template.skin_faces]
+    ids, outer_F = outer_skin(template)
+    S, G = trimesh.remesh.subdivide(rest, F)  # a denser tessellation, as a scanner's
+    jaw = template.landmark_points(template.vertices.astype(np.float64), "478")[172]
+    bump = np.exp(-(np.linalg.norm(S - jaw, axis=1) / 0.004) ** 2)
+    scan = S - 0.004 * bump[:, None] * vertex_normals(S, G)
+    sim = Similarity(1.0, np.eye(3), np.zeros(3))
+    gap = {}
+    for cover in (False, True):
+        out = refine_nricp(template, ids, rest, scan, G, sim, cover=cover)
+        gap[cover] = ExactSurfaceProjector(out, outer_F).project(scan[bump > 0.3])[3].mean()
+    assert gap[True] < 0.7 * gap[False], gap  # 1.9 -> 1.1 mm
+    assert gap[True] < 1.5e-3, gap
+
+
 def test_register_refuses_bad_refine_iterations_before_training(template):
     from sphear_core.registration.pipeline import register
 

@@ -9,9 +9,13 @@ from __future__ import annotations
 
 import numpy as np
 
+COVER_GATE_M = 1e-3  # a scan point farther than this from the deformed skin pulls it (the coverage term)
+COVER_MAX_M = 1e-2  # ... unless it is farther than this (a part of the scan the template does not model)
+
 
 def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: int = 12,
-                 stiffness=(30.0, 1.0), exclude_faces: np.ndarray | None = None) -> np.ndarray:
+                 stiffness=(30.0, 1.0), exclude_faces: np.ndarray | None = None,
+                 cover: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Non-rigid ICP of the template skin ``x`` (Vs, 3) onto a surface (``proj``: a surface
     projector, in the template frame), its vertices ``ids`` pulled to their closest points.
 
@@ -26,7 +30,7 @@ def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: 
     from scipy.sparse.linalg import factorized
 
     from sphear_core.geometry.data import skin_adjacency
-    from sphear_core.ops.topology import vertex_normals
+    from sphear_core.ops.topology import unique_edges, vertex_normals
 
     faces = template.faces[template.skin_faces]
     n = template.n_skin_vertices
@@ -34,6 +38,14 @@ def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: 
     deg = np.asarray(A.sum(1)).ravel()
     L = (diags(deg) - A).tocsr()
     x0 = template.vertices[:n].astype(np.float64)
+    if cover is not None:
+        inside = np.zeros(n, bool)
+        inside[ids] = True
+        outer_F = faces[inside[faces].all(1)]
+        edges, counts = unique_edges(outer_F)
+        rim = np.zeros(n, bool)
+        rim[edges[counts == 1].ravel()] = True
+        interior = ~rim[outer_F].any(1)  # outer-skin faces off its border (neck, openings)
     for it in range(iterations):
         lam = stiffness[0] * (stiffness[1] / stiffness[0]) ** (it / max(iterations - 1, 1))
         nrm = vertex_normals(x, faces)
@@ -45,8 +57,29 @@ def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: 
         w[ids[gate]] = 1.0
         target = x.copy()
         target[ids] = cp
-        M = (diags(w + 1e-3) + lam * (L.T @ L)).tocsc()
-        solve = factorized(M)
+        M = diags(w + 1e-3) + lam * (L.T @ L)
         rhs = w[:, None] * target + 1e-3 * x + lam * (L.T @ (L @ x0))
+        if cover is not None:
+            C, points = _coverage_rows(x, outer_F, interior, *cover)
+            M = M + C.T @ C
+            rhs = rhs + C.T @ points
+        solve = factorized(M.tocsc())
         x = np.stack([solve(rhs[:, k]) for k in range(3)], 1)
     return x
+
+
+def _coverage_rows(x, outer_F, interior, points, normals):
+    """(C (K', n) sparse, targets (K', 3)): the barycentric rows of the skin points that the scan
+    points not yet covered pull, and those scan points (see :func:`nricp_deform`'s ``cover``)."""
+    from scipy.sparse import csr_matrix
+
+    from sphear_core.ops.proximity import ExactSurfaceProjector
+
+    _, f, bary, dist = ExactSurfaceProjector(x, outer_F).project(points, normals, min_cos=0.5)
+    fn = np.cross(x[outer_F[f, 1]] - x[outer_F[f, 0]], x[outer_F[f, 2]] - x[outer_F[f, 0]])
+    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-30)
+    k = np.nonzero((dist > COVER_GATE_M) & (dist < COVER_MAX_M) & interior[f]
+                   & ((fn * normals).sum(1) > 0.5))[0]  # projection falls back to any face
+    rows = np.repeat(np.arange(len(k)), 3)
+    C = csr_matrix((bary[k].ravel(), (rows, outer_F[f[k]].ravel())), shape=(len(k), len(x)))
+    return C, points[k]

@@ -31,6 +31,7 @@ log = logging.getLogger(__name__)
 
 MIN_LANDMARKS = 100  # of the 468 skin landmarks
 REFINE_ITERATIONS = 12  # non-rigid ICP rounds after the embedding (register's default; see refine_nricp)
+COVER_POINTS = 65536  # scan points at most that the ICP's coverage term looks at (refine_nricp)
 MAX_TRAIN_FACES = 2_000_000  # larger scans are subsampled to a point set for training
 HEAD_SIZE_M = (0.12, 0.8)  # plausible bounding-box diagonal of a head scan in metres
 # Weight of the deformation-smoothness term (train.py, not in the paper; w_def=0 is the paper's
@@ -422,23 +423,38 @@ def _check_refine_iterations(n) -> None:
         raise InputError(f"refine_iterations must be an integer >= 0, got {n!r}")
 
 
-def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int = 12) -> np.ndarray:
+def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int = 12,
+                 cover: bool = True) -> np.ndarray:
     """Non-rigid ICP of a registration ``R`` (template vertices in scan coordinates) onto the scan.
 
     In the template frame (``sim``: scan -> template), the outer skin ``outer_ids`` is pulled to
     its closest scan points, not to faces on a hole's border, against the template's own shape
     as the smoothness prior (:func:`sphear_core.registration.nricp.nricp_deform`, the stiffness
-    decaying 30 -> 1). Returns the refined skin vertices in scan coordinates.
+    decaying 30 -> 1); scan points the skin does not reach (1-10 mm off, not on a hole's border)
+    pull their closest skin points in turn (the coverage term; ``cover=False`` leaves it out).
+    Returns the refined skin vertices in scan coordinates.
     """
     from sphear_core.ops.proximity import ExactSurfaceProjector
+    from sphear_core.ops.topology import vertex_normals
     from sphear_core.registration.nricp import nricp_deform
     from sphear_core.registration.projection import _border_faces
 
     ns = template.n_skin_vertices
     _check_refine_iterations(iterations)
-    proj = ExactSurfaceProjector(sim.apply(scan_V), scan_F)
+    V = sim.apply(np.asarray(scan_V, np.float64))
+    proj = ExactSurfaceProjector(V, scan_F)
+    border = _border_faces(scan_F, len(V))
+    # the scan points that pull the skin where it does not reach them: off the holes' borders,
+    # at most COVER_POINTS of them
+    usable = np.ones(len(V), bool)
+    usable[scan_F[border].ravel()] = False
+    usable[np.setdiff1d(np.arange(len(V)), scan_F.ravel())] = False
+    pick = np.nonzero(usable)[0]
+    if len(pick) > COVER_POINTS:
+        pick = np.sort(np.random.default_rng(0).choice(pick, COVER_POINTS, replace=False))
+    pts = (V[pick], vertex_normals(V, scan_F)[pick]) if cover else None
     x = nricp_deform(template, proj, sim.apply(np.asarray(R, np.float64)[:ns]), np.asarray(outer_ids),
-                     iterations=iterations, exclude_faces=_border_faces(scan_F, len(scan_V)))
+                     iterations=iterations, exclude_faces=border, cover=pts)
     return sim.invert(x)
 
 
