@@ -4,15 +4,15 @@ Targets are ICT-FaceKit identities (neutral, and with random sparse ARKit expres
 re-tessellated at 2 mm to an unrelated topology, in three variants: clean, scanner-like noise
 (sigma 0.2 mm) and holes (under the chin and at both ears). Ground-truth correspondence of every
 template skin vertex is known exactly (the template was built on ICT's surface). MakeHuman targets
-(``mh_clean``, ``mh_noise``: random macro/detail mixes of hm08, neutral, cut and re-tessellated the
-same way) have no exact correspondence: their ground truth is the committed template -> hm08 map
+(``mh_clean``, ``mh_noise``, ``mh_holes``: random macro/detail mixes of hm08, neutral, cut and
+re-tessellated the same way, the holes placed from the ground truth of the template's chin and ears) have no exact correspondence: their ground truth is the committed template -> hm08 map
 (built by this registration, so it favours SR), and every method is also scored against the older
 NR-ICP map (``corr_face_mean_vs_nricp_map``, which favours NR-ICP). All methods get the same
 automatic landmarks (16 views, FaceMesh, triangulation, surface refinement).
 
     python benchmarks/registration.py --n 5 --variants clean noise holes --steps 2000 --threads 1 --out DIR &
     python benchmarks/registration.py --n 5 --variants clean noise holes --steps 2000 --threads 1 --out DIR
-    python benchmarks/registration.py --n 5 --variants mh_clean mh_noise --steps 2000 --threads 1 --out DIR
+    python benchmarks/registration.py --n 5 --variants mh_clean mh_noise mh_holes --steps 2000 --threads 1 --out DIR
 
 Per-target results are cached as JSON (the benchmark resumes, and several processes may share
 one ``--out`` to use more cores: each claims a target with a lock file). The script prints a
@@ -45,7 +45,7 @@ from sphear_core.template.template import load_template  # noqa: E402
 
 FACE_PARTS = ("face", "lips", "ear_left", "ear_right")
 # ICT-FaceKit targets (exact ground truth), then MakeHuman mixes (neutral only; ground truth through a map)
-VARIANTS = ("clean", "noise", "holes", "mh_clean", "mh_noise")
+VARIANTS = ("clean", "noise", "holes", "mh_clean", "mh_noise", "mh_holes")  # appended: a variant's seeds are its index
 METHODS = ("sr", "sr_proj", "sr_refine", "procrustes", "nricp", "dt")
 LABELS = {"sr": "SR (ours)", "sr_proj": "SR + projection", "sr_refine": "SR + ICP refine", "procrustes": "Procrustes",
           "nricp": "NR-ICP (amberg)", "dt": "DT-style (sumner)"}
@@ -65,19 +65,29 @@ def _correspondence(template, R, gt_vertices, gt_valid):
     return np.linalg.norm(R - gt_vertices[:n], axis=1) * 1e3, face, outer
 
 
+def face_region_faces(template) -> np.ndarray:
+    """The template skin's faces in the scored face region (FACE_PARTS)."""
+    skin_F = template.faces[template.skin_faces]
+    return skin_F[np.isin(template.face_part[template.skin_faces], [template.part_id(p) for p in FACE_PARTS])]
+
+
+def near_face_region(template, tgt, points) -> np.ndarray:
+    """(N,) bool: the scan points within 2 mm of the face region's ground truth on the target."""
+    n = template.n_skin_vertices
+    return SurfaceProjector(np.nan_to_num(tgt.gt_vertices[:n]), face_region_faces(template)).project(points)[3] < 2e-3
+
+
 def evaluate(template, R, tgt, lm_scan_gt, P_scan) -> dict:
     """Correspondence error on the face region and all outer skin, surface distances, landmark error (mm);
     for targets with further ground truths (MakeHuman) also the correspondence error under each."""
-    n = len(R)
     err, face, outer = _correspondence(template, R, tgt.gt_vertices, tgt.gt_valid)
     skin_F = template.faces[template.skin_faces]
     d_t2s = SurfaceProjector(tgt.vertices, tgt.faces).project(R[face])[3] * 1e3
     rng = np.random.default_rng(0)
     sample = tgt.vertices[rng.choice(len(tgt.vertices), size=min(20000, len(tgt.vertices)), replace=False)]
     # scan->template on the part of the scan the face region covers
-    face_F = skin_F[np.isin(template.face_part[template.skin_faces], [template.part_id(p) for p in FACE_PARTS])]
-    gt_face = SurfaceProjector(np.nan_to_num(tgt.gt_vertices[:n]), face_F)  # the face region on the target
-    near_face = gt_face.project(sample)[3] < 2e-3
+    face_F = face_region_faces(template)
+    near_face = near_face_region(template, tgt, sample)
     d_s2t = SurfaceProjector(R, face_F).project(sample[near_face])[3] * 1e3
     # the same scan points against the whole registered outer skin: near the face region's border a
     # point's closest registered surface may lie just outside that region, which the distance to
@@ -227,7 +237,7 @@ def _derived(method: str, template, R_sr, tgt, sr_metrics: dict) -> dict:
 
 def _sr_options(args) -> dict:
     """SR training options the command line sets (left out: register()'s defaults)."""
-    opts = {"adaptive_sampling": args.adaptive, "lr_warmup": args.lr_warmup}
+    opts = {"adaptive_sampling": args.adaptive, "lr_warmup": args.lr_warmup, "w_lmks": args.w_lmks}
     return {k: v for k, v in opts.items() if v is not None}
 
 
@@ -354,7 +364,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, default=5, help="targets per variant and expression state (neutral/expr)")
     ap.add_argument("--variants", nargs="+", default=["clean", "noise", "holes"], choices=VARIANTS,
-                    help="ICT-FaceKit clean / noise / holes; MakeHuman mh_clean / mh_noise (neutral only)")
+                    help="ICT-FaceKit clean / noise / holes; MakeHuman mh_clean / mh_noise / mh_holes (neutral only)")
     ap.add_argument("--start", type=int, default=0, help="first target index (targets start .. start + n - 1)")
     ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     ap.add_argument("--steps", type=int, default=3000, help="spherical registration steps")
@@ -374,6 +384,8 @@ def main(argv=None) -> int:
                     help=f"SR error-driven sampling fraction (default: register()'s, {ADAPTIVE_SAMPLING}; 0 = paper)")
     ap.add_argument("--lr-warmup", type=int, default=None,
                     help=f"SR learning-rate warm-up steps (default: register()'s, min({LR_WARMUP_MAX}, steps/4); 0 = paper)")
+    ap.add_argument("--w-lmks", type=float, default=None,
+                    help="SR landmark weight (default: register()'s, TrainConfig.w_lmks = 1; the paper's)")
     ap.add_argument("--drop-landmarks", nargs="+", default=[], metavar="GROUP",
                     help="leave these template landmark groups (e.g. face_oval) out for every method; use a "
                          "cache of its own, since cached targets keep the landmarks they were computed with")

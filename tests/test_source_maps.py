@@ -126,8 +126,20 @@ def test_makehuman_benchmark_target_has_its_ground_truth_on_the_scan(template, m
     assert np.array_equal(half_valid, other.mapped) and np.allclose(half_gt[half_valid], t.gt_vertices[half_valid])
     noisy = make_mh_target(mh, template, m, np.random.default_rng(3), name="mh", variant="noise")
     assert 1e-4 < np.abs(noisy.vertices - t.vertices).std() < 3e-4
-    with pytest.raises(ValueError, match="holes"):
-        make_mh_target(mh, template, m, np.random.default_rng(3), name="mh", variant="holes")
+    holes = make_mh_target(mh, template, m, np.random.default_rng(3), name="mh", variant="holes")
+    # three holes: under the chin and at both ears, where the ground truth of those parts lies
+    from sphear_core.ops.topology import unique_edges
+
+    e, c = unique_edges(holes.faces)
+    rim = holes.vertices[np.unique(e[c == 1])]
+    assert 0.5 * len(t.faces) < len(holes.faces) < 0.98 * len(t.faces)
+    vp = template.vertex_part[: len(t.gt_vertices)]
+    for part in ("ear_left", "ear_right"):
+        ear = np.nanmean(t.gt_vertices[(vp == template.part_id(part)) & t.gt_valid], axis=0)
+        assert np.linalg.norm(rim - ear, axis=1).min() < 0.02, part
+        assert ExactSurfaceProjector(holes.vertices, holes.faces).project(ear[None])[3][0] > 5e-3, part
+    with pytest.raises(ValueError, match="bumps"):
+        make_mh_target(mh, template, m, np.random.default_rng(3), name="mh", variant="bumps")
 
 
 def test_data_cli_uses_the_committed_map_and_keeps_its_copy_on_resume(tmp_path, shared_data, caplog):

@@ -77,6 +77,11 @@ def cut_holes(V: np.ndarray, F: np.ndarray, centres: np.ndarray, radius: float) 
     return V[used], keep
 
 
+HOLE_RADIUS = 0.018  # the holes variant's holes (m)
+CHIN_HOLE_OFFSET = np.array([0.0, -0.012, -0.03])  # from the chin's lowest point to the hole under it
+HOLES_INFO = "under the chin, both ears (18 mm radius)"
+
+
 def make_target(ict, template, rng: np.random.Generator, *, name: str, expression: bool = False,
                 variant: str = "clean", edge: float = 2.0e-3, noise_m: float = 0.2e-3) -> Target:
     """One benchmark target (see module docstring). ``variant`` is clean, noise or holes."""
@@ -94,10 +99,9 @@ def make_target(ict, template, rng: np.random.Generator, *, name: str, expressio
         info["noise_m"] = noise_m
     elif variant == "holes":
         lm = V_ict[ict.landmarks68_vertex]
-        chin_under = lm[8] + np.array([0.0, -0.012, -0.03])
         ears = [np.array([s * 0.075, 0.03, 0.0]) for s in (-1, 1)]
-        U, G = cut_holes(U, G, np.stack([chin_under, *ears]), 0.018)
-        info["holes"] = "under the chin, both ears (18 mm radius)"
+        U, G = cut_holes(U, G, np.stack([lm[8] + CHIN_HOLE_OFFSET, *ears]), HOLE_RADIUS)
+        info["holes"] = HOLES_INFO
     elif variant != "clean":
         raise ValueError(f"unknown variant {variant!r}")
     tri = template.arrays["ict_source_triangle"]
@@ -112,7 +116,9 @@ def make_mh_target(mh, template, source_map, rng: np.random.Generator, *, name: 
                    edge: float = 2.0e-3, noise_m: float = 0.2e-3, blender=None, other_maps=None) -> Target:
     """One MakeHuman benchmark target: a random macro/detail mix of hm08 (the G dataset's sampler),
     its head cut at the template's neck plane with the openings closed (``source_maps.mh_scan``),
-    re-tessellated at ``edge`` like the ICT targets; ``variant`` clean or noise.
+    re-tessellated at ``edge`` like the ICT targets; ``variant`` clean, noise or holes (cut like
+    the ICT targets': under the chin, placed from the ground truth of the template's chin
+    landmark, and at both ears, centred on the ground truth of the template's ears).
 
     MakeHuman has no exact template correspondence: the ground truth is ``source_map`` (a template ->
     hm08 :class:`~sphear_core.geometry.data.SourceMap`) evaluated on the mixed mesh, which keeps hm08's
@@ -125,8 +131,8 @@ def make_mh_target(mh, template, source_map, rng: np.random.Generator, *, name: 
     from sphear_core.geometry.makehuman import MakeHumanBlender
     from sphear_core.registration.source_maps import map_points, mh_scan
 
-    if variant not in ("clean", "noise"):
-        raise ValueError(f"MakeHuman targets come clean or with noise, not {variant!r}")
+    if variant not in ("clean", "noise", "holes"):
+        raise ValueError(f"MakeHuman targets come clean, with noise or with holes, not {variant!r}")
     blender = blender or MakeHumanBlender(mh)
     ident = blender.sample_identity(rng)
     V_mh = blender.identity_vertices(ident)
@@ -138,6 +144,16 @@ def make_mh_target(mh, template, source_map, rng: np.random.Generator, *, name: 
         U = U + rng.normal(0.0, noise_m, U.shape)
         info["noise_m"] = noise_m
     gt = map_points(source_map.triangle, source_map.bary, V_mh, mh.triangles)
+    if variant == "holes":
+        chin = template.landmark_points(gt, "478")[152]  # FaceMesh's lowest chin point
+        vp = template.vertex_part[: len(gt)]
+        ears = [np.nanmean(gt[(vp == template.part_id(p)) & source_map.mapped], axis=0)
+                for p in ("ear_left", "ear_right")]
+        centres = np.stack([chin + CHIN_HOLE_OFFSET, *ears])
+        if not np.isfinite(centres).all():
+            raise ValueError(f"{name}: the map leaves the chin landmark or an ear unmapped; cannot place the holes")
+        U, G = cut_holes(U, G, centres, HOLE_RADIUS)
+        info["holes"] = HOLES_INFO
     other = {k: (map_points(m.triangle, m.bary, V_mh, mh.triangles), m.mapped.copy())
              for k, m in (other_maps or {}).items()}
     return Target(name, U.astype(np.float64), G, gt, source_map.mapped.copy(), info, other)
