@@ -5,7 +5,8 @@ re-tessellated at 2 mm to an unrelated topology, in three variants: clean, scann
 (sigma 0.2 mm) and holes (under the chin and at both ears). Ground-truth correspondence of every
 template skin vertex is known exactly (the template was built on ICT's surface). MakeHuman targets
 (``mh_clean``, ``mh_noise``, ``mh_holes``: random macro/detail mixes of hm08, neutral, cut and
-re-tessellated the same way, the holes placed from the ground truth of the template's chin and ears) have no exact correspondence: their ground truth is the committed template -> hm08 map
+re-tessellated the same way, the holes placed from the ground truth of the template's chin and
+ears) have no exact correspondence: their ground truth is the committed template -> hm08 map
 (built by this registration, so it favours SR), and every method is also scored against the older
 NR-ICP map (``corr_face_mean_vs_nricp_map``, which favours NR-ICP). All methods get the same
 automatic landmarks (16 views, FaceMesh, triangulation, surface refinement).
