@@ -209,24 +209,32 @@ def _target(template, ict, idx, variant, expression, name):
     return make_target(ict, template, rng, name=name, expression=expression, variant=variant)
 
 
+def refine_sr(template, R_sr, tgt, *, cover: bool = True) -> np.ndarray:
+    """The SR result refined by register()'s non-rigid ICP (``cover``: its coverage term), in the
+    template frame of the SR result's Procrustes fit to the template instead of register's
+    landmark similarity. Returns the template vertices, not yet projected onto the scan."""
+    from sphear_core.registration.baselines import landmark_procrustes
+    from sphear_core.registration.pipeline import REFINE_ITERATIONS, refine_nricp
+    from sphear_core.registration.prior import outer_skin
+
+    R = np.array(R_sr, np.float64)
+    ids, _ = outer_skin(template)
+    sim = landmark_procrustes(R[ids], template.vertices.astype(np.float64)[ids])
+    R[: template.n_skin_vertices] = refine_nricp(template, ids, R, tgt.vertices, tgt.faces, sim,
+                                                 iterations=REFINE_ITERATIONS, cover=cover)
+    return R
+
+
 def _derived(method: str, template, R_sr, tgt, sr_metrics: dict) -> dict:
     """Metrics of the SR result projected onto the scan, as register(project="scan") does it
-    (sr_proj), or refined by non-rigid ICP and then projected, as
-    register() does it by default (sr_refine; its template frame is the SR
-    result's Procrustes fit to the template instead of register's landmark similarity)."""
-    from sphear_core.registration.baselines import landmark_procrustes
-    from sphear_core.registration.pipeline import REFINE_ITERATIONS, project_registration, refine_nricp
-    from sphear_core.registration.prior import outer_skin
+    (sr_proj), or refined by non-rigid ICP (:func:`refine_sr`) and then projected, as register()
+    does it by default (sr_refine)."""
+    from sphear_core.registration.pipeline import project_registration
 
     t0 = time.time()
     R_sr = np.asarray(R_sr, np.float64)
     if method == "sr_refine":
-        ids, _ = outer_skin(template)
-        rest = template.vertices.astype(np.float64)
-        sim = landmark_procrustes(R_sr[ids], rest[ids])
-        R_sr = R_sr.copy()
-        R_sr[: template.n_skin_vertices] = refine_nricp(template, ids, R_sr, tgt.vertices, tgt.faces, sim,
-                                                        iterations=REFINE_ITERATIONS)
+        R_sr = refine_sr(template, R_sr, tgt)
     R, rep = project_registration(template, R_sr, tgt.vertices, tgt.faces)
     m = evaluate(template, R, tgt, None, None)
     for k in ("landmark_mean", "landmark_median", "landmark_per_point_mm"):

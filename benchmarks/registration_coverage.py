@@ -28,9 +28,7 @@ sys.path.insert(0, str(HERE.parent))
 import registration as bench  # noqa: E402  (benchmarks/registration.py: targets and metrics)
 
 from sphear_core.ops.proximity import ExactSurfaceProjector  # noqa: E402
-from sphear_core.registration.baselines import landmark_procrustes  # noqa: E402
-from sphear_core.registration.pipeline import REFINE_ITERATIONS, project_registration, refine_nricp  # noqa: E402
-from sphear_core.registration.prior import outer_skin  # noqa: E402
+from sphear_core.registration.pipeline import project_registration  # noqa: E402
 
 VMAX_MM = 2.0  # colour scale of the picture: blue 0 -> red >= 2 mm; grey below 0.25 mm
 
@@ -50,15 +48,11 @@ def refine_both(template, ict, cache: Path, name: str) -> dict:
         raise SystemExit(f"{path}: no saved SR result (run benchmarks/registration.py with --out {cache} first)")
     tgt = bench._target(template, ict, idx, variant, expression, name)
     R0 = np.load(path).astype(np.float64)
-    ids, _ = outer_skin(template)
-    sim = landmark_procrustes(R0[ids], template.vertices.astype(np.float64)[ids])  # as the benchmark's sr_refine
     skin_F = template.faces[template.skin_faces]
     out = {"target": tgt, "face": bench.near_face_region(template, tgt, tgt.vertices)}
-    for cover in (False, True):
-        R = R0.copy()
-        R[: template.n_skin_vertices] = refine_nricp(template, ids, R0, tgt.vertices, tgt.faces, sim,
-                                                     iterations=REFINE_ITERATIONS, cover=cover)
-        R, _ = project_registration(template, R, tgt.vertices, tgt.faces)
+    for cover in (False, True):  # as the benchmark's sr_refine, with and without the term
+        R, _ = project_registration(template, bench.refine_sr(template, R0, tgt, cover=cover), tgt.vertices,
+                                    tgt.faces)
         m = bench.evaluate(template, R, tgt, None, None)
         d = ExactSurfaceProjector(R, skin_F).project(tgt.vertices)[3] * 1e3
         out[cover] = (R, m, d)

@@ -128,20 +128,12 @@ def test_makehuman_benchmark_target_has_its_ground_truth_on_the_scan(template, m
     assert 1e-4 < np.abs(noisy.vertices - t.vertices).std() < 3e-4
     holes = make_mh_target(mh, template, m, np.random.default_rng(3), name="mh", variant="holes")
     # three holes: under the chin and at both ears, where the ground truth of those parts lies
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
+    from sphear_core.ops.topology import boundary_loops
 
-    from sphear_core.ops.topology import unique_edges
-
-    assert (unique_edges(t.faces)[1] == 1).sum() == 0  # the clean target is closed
-    e, c = unique_edges(holes.faces)
-    b = e[c == 1]
-    used = np.unique(b)
-    remap = np.searchsorted(used, b)
-    loops = connected_components(coo_matrix((np.ones(len(b)), (remap[:, 0], remap[:, 1])),
-                                            shape=(len(used), len(used))), directed=False)[0]
-    assert loops == 3, loops
-    rim = holes.vertices[used]
+    assert boundary_loops(t.faces) == []  # the clean target is closed
+    loops = boundary_loops(holes.faces)
+    assert len(loops) == 3, len(loops)
+    rim = holes.vertices[np.concatenate(loops)]
     assert 0.5 * len(t.faces) < len(holes.faces) < 0.98 * len(t.faces)
     vp = template.vertex_part[: len(t.gt_vertices)]
     for part in ("ear_left", "ear_right"):

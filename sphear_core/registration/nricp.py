@@ -30,7 +30,8 @@ def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: 
     from scipy.sparse.linalg import factorized
 
     from sphear_core.geometry.data import skin_adjacency
-    from sphear_core.ops.topology import unique_edges, vertex_normals
+    from sphear_core.ops.topology import vertex_normals
+    from sphear_core.registration.projection import _border_faces
 
     faces = template.faces[template.skin_faces]
     n = template.n_skin_vertices
@@ -42,10 +43,7 @@ def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: 
         inside = np.zeros(n, bool)
         inside[ids] = True
         outer_F = faces[inside[faces].all(1)]
-        edges, counts = unique_edges(outer_F)
-        rim = np.zeros(n, bool)
-        rim[edges[counts == 1].ravel()] = True
-        interior = ~rim[outer_F].any(1)  # outer-skin faces off its border (neck, openings)
+        interior = ~_border_faces(outer_F, n)  # outer-skin faces off its border (neck, openings)
     for it in range(iterations):
         lam = stiffness[0] * (stiffness[1] / stiffness[0]) ** (it / max(iterations - 1, 1))
         nrm = vertex_normals(x, faces)
@@ -74,10 +72,10 @@ def _coverage_rows(x, outer_F, interior, points, normals):
     from scipy.sparse import csr_matrix
 
     from sphear_core.ops.proximity import ExactSurfaceProjector
+    from sphear_core.ops.topology import face_normals
 
     _, f, bary, dist = ExactSurfaceProjector(x, outer_F).project(points, normals, min_cos=0.5)
-    fn = np.cross(x[outer_F[f, 1]] - x[outer_F[f, 0]], x[outer_F[f, 2]] - x[outer_F[f, 0]])
-    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-30)
+    fn = face_normals(x, outer_F[f])
     k = np.nonzero((dist > COVER_GATE_M) & (dist < COVER_MAX_M) & interior[f]
                    & ((fn * normals).sum(1) > 0.5))[0]  # projection falls back to any face
     rows = np.repeat(np.arange(len(k)), 3)

@@ -444,15 +444,17 @@ def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int
     V = sim.apply(np.asarray(scan_V, np.float64))
     proj = ExactSurfaceProjector(V, scan_F)
     border = _border_faces(scan_F, len(V))
-    # the scan points that pull the skin where it does not reach them: off the holes' borders,
-    # at most COVER_POINTS of them
-    usable = np.ones(len(V), bool)
-    usable[scan_F[border].ravel()] = False
-    usable[np.setdiff1d(np.arange(len(V)), scan_F.ravel())] = False
-    pick = np.nonzero(usable)[0]
-    if len(pick) > COVER_POINTS:
-        pick = np.sort(np.random.default_rng(0).choice(pick, COVER_POINTS, replace=False))
-    pts = (V[pick], vertex_normals(V, scan_F)[pick]) if cover else None
+    pts = None
+    if cover:
+        # the scan points that pull the skin where it does not reach them: on a face, off the
+        # holes' borders, at most COVER_POINTS of them
+        usable = np.zeros(len(V), bool)
+        usable[scan_F.ravel()] = True
+        usable[scan_F[border].ravel()] = False
+        pick = np.nonzero(usable)[0]
+        if len(pick) > COVER_POINTS:
+            pick = np.sort(np.random.default_rng(0).choice(pick, COVER_POINTS, replace=False))
+        pts = (V[pick], vertex_normals(V, scan_F)[pick])
     x = nricp_deform(template, proj, sim.apply(np.asarray(R, np.float64)[:ns]), np.asarray(outer_ids),
                      iterations=iterations, exclude_faces=border, cover=pts)
     return sim.invert(x)
