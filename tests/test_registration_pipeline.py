@@ -193,7 +193,9 @@ def test_committed_template_prior_registers_the_template_onto_itself(template):
 def test_committed_facemesh_template_landmarks_are_reproducible_and_on_the_skin(template, tmp_path):
     """The template side of automatic registration: FaceMesh on the template's renders, snapped.
 
-    Recomputed from scratch it equals the committed file; every point lies on the outer skin;
+    Recomputed from scratch it matches the committed file (to 10 micrometres: FaceMesh's TFLite
+    kernels round differently on different CPUs; 2 um apart on an AVX-512 Xeon, stop 16); every
+    point lies on the outer skin;
     the detector's known offsets from the defined points show (brows several mm) while the
     well-defined eye corners stay close. A file for another template is refused.
     """
@@ -212,7 +214,10 @@ def test_committed_facemesh_template_landmarks_are_reproducible_and_on_the_skin(
     committed = template_facemesh_landmarks(template)
     fresh = compute_template_facemesh_landmarks(template)
     assert ASSET.is_file() and committed.valid.sum() >= 460
-    assert np.array_equal(committed.face, fresh.face) and np.allclose(committed.bary, fresh.bary, atol=1e-9)
+    assert np.array_equal(committed.valid, fresh.valid)
+    moved = np.linalg.norm(committed.points(template.vertices, template.faces)
+                           - fresh.points(template.vertices, template.faces), axis=1)[committed.valid]
+    assert moved.max() < 1e-5, f"recomputed template landmarks moved up to {moved.max() * 1e3:.4f} mm"
     assert np.isin(committed.face[committed.valid], template.part_faces(*OUTER_SKIN_PARTS)).all()
     assert (committed.bary[committed.valid] >= -1e-9).all() and np.allclose(committed.bary.sum(1), 1.0)
     P = committed.points(template.vertices, template.faces)
