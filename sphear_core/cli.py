@@ -125,7 +125,7 @@ def cmd_register(args) -> int:
     kw = dict(template=template, landmarks=args.landmarks, steps=args.steps, seed=args.seed, device=args.device,
               refine_landmarks="none" if args.no_refine else args.refine,
               template_landmarks=args.template_landmarks, project=args.project,
-              refine_iterations=args.refine_iterations)
+              refine_iterations=args.refine_iterations, use_colors=args.colors)
     if args.adaptive is not None:
         kw["adaptive_sampling"] = args.adaptive
     if args.lr_warmup is not None:
@@ -210,6 +210,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="how auto landmarks go onto the scan: closest point (default), the paper's eq. 7 "
                         "refinement through the scan's sphere embedding, or the plain triangulation")
     p.add_argument("--no-refine", action="store_true", help="same as --refine none")
+    p.add_argument("--colors", action="store_true",
+                   help="show the scan's vertex colours or texture in the automatic landmarks' renders (off by "
+                        "default: the template side is found on untextured renders, and colour on the scan side "
+                        "alone raised the landmark error on the benchmark; see docs/registration.md)")
     p.add_argument("--template-landmarks", default="auto", choices=("auto", "facemesh", "defined"),
                    help="template side of the landmark loss: FaceMesh's view of the template (cancels the "
                         "detector's offsets), the defined 478 points, or auto (facemesh for auto landmarks)")

@@ -8,6 +8,7 @@ Public API::
 
     register(scan_V, scan_F, *, landmarks="auto", steps=10000, prior="default", ...) -> Registration
     register_file(path, out_dir, ...) / register_folder(in_dir, out_dir, ...)   (resumable)
+    ScanColors(vertex_colors= | uv=, face_uv=, texture=) / scan_colors(mesh, path)  (register(colors=))
     landmark_procrustes / procrustes_only / nricp("amberg" | "sumner", ...)    (baselines)
     fit_pair(template_V, template_F, scan_V, scan_F, template_lmks, scan_lmks, *, steps, ...) -> PairEmbedding
     fit_single(V, F, *, steps, ...) -> SurfaceEmbedding
@@ -25,6 +26,8 @@ _LAZY = {
     "register_folder": "pipeline",
     "Registration": "pipeline",
     "prepare_scan": "pipeline",
+    "ScanColors": "pipeline",
+    "scan_colors": "pipeline",
     "landmark_procrustes": "baselines",
     "nricp": "baselines",
     "procrustes_only": "baselines",

@@ -65,6 +65,79 @@ class ScanReport:
     notes: list = field(default_factory=list)
 
 
+@dataclass(frozen=True)
+class ScanColors:
+    """A scan's surface colour, which the automatic landmarks' renders show (a real scan's texture
+    is what FaceMesh reads best): per-vertex ``vertex_colors`` (V, 3|4) in [0, 1] or uint8, or a
+    texture: ``uv`` (Vt, 2) with origin bottom-left, ``face_uv`` (F, 3) and ``texture``
+    (H, W, 3|4) uint8 or float in [0, 1] with row 0 at the top. ``source`` says where it came from."""
+
+    vertex_colors: np.ndarray | None = None
+    uv: np.ndarray | None = None
+    face_uv: np.ndarray | None = None
+    texture: np.ndarray | None = None
+    source: str = "given"
+
+    def checked(self, n_vertices: int, n_faces: int, name: str = "scan") -> "ScanColors":
+        """The colours as float arrays in [0, 1], RGB; raises InputError naming ``name`` and the array."""
+        from sphear_core._checks import as_float_array
+
+        tex = [x is not None for x in (self.uv, self.face_uv, self.texture)]
+        if any(tex) and not all(tex):
+            raise InputError(f"{name}: a scan texture needs uv, face_uv and texture together")
+        if all(tex) and self.vertex_colors is not None:
+            raise InputError(f"{name}: give vertex colours or a texture, not both")
+        if self.vertex_colors is not None:
+            c = np.asarray(self.vertex_colors)
+            check_shape(c, f"{name}: vertex_colors", (n_vertices, None))
+            return ScanColors(vertex_colors=_unit_rgb(c, f"{name}: vertex_colors"), source=self.source)
+        if not all(tex):
+            return self
+        uv = as_float_array(self.uv, f"{name}: uv", (None, 2), np.float64)
+        fuv = np.asarray(self.face_uv)
+        check_shape(fuv, f"{name}: face_uv", (n_faces, 3))
+        if fuv.size and (fuv.min() < 0 or fuv.max() >= len(uv)):
+            raise InputError(f"{name}: face_uv indices outside [0, {len(uv)})")
+        t = np.asarray(self.texture)
+        if t.ndim == 2:
+            t = t[..., None]
+        check_shape(t, f"{name}: texture", (None, None, None))
+        if t.shape[2] in (1, 2):  # grey, grey + alpha
+            t = t[..., :1].repeat(3, axis=2)
+        return ScanColors(uv=uv, face_uv=fuv.astype(np.int64), texture=_unit_rgb(t, f"{name}: texture"),
+                          source=self.source)
+
+    def subset(self, used: np.ndarray, kept_faces: np.ndarray) -> "ScanColors":
+        """The colours of a scan reduced to vertices ``used`` (old ids, in new order) and faces ``kept_faces``."""
+        if self.vertex_colors is not None:
+            return ScanColors(vertex_colors=self.vertex_colors[used], source=self.source)
+        if self.face_uv is not None:
+            return ScanColors(uv=self.uv, face_uv=self.face_uv[kept_faces], texture=self.texture,
+                              source=self.source)
+        return self
+
+    @property
+    def kind(self) -> str:
+        return "vertex colours" if self.vertex_colors is not None else "texture" if self.texture is not None else "none"
+
+    def render_kwargs(self) -> dict:
+        return {"vertex_colors": self.vertex_colors, "uv": self.uv, "face_uv": self.face_uv, "texture": self.texture}
+
+
+def _unit_rgb(c: np.ndarray, what: str) -> np.ndarray:
+    """(..., 3|4) uint8 or float colours -> float64 RGB in [0, 1]."""
+    if c.shape[-1] not in (3, 4):
+        raise InputError(f"{what} must have 3 (RGB) or 4 (RGBA) channels, got {c.shape[-1]}")
+    if c.dtype == np.uint8:
+        return c[..., :3].astype(np.float64) / 255.0
+    c = np.asarray(c[..., :3], np.float64)
+    if not np.isfinite(c).all():
+        raise InputError(f"{what} contain NaN or inf")
+    if c.size and (c.min() < 0.0 or c.max() > 1.0):
+        raise InputError(f"{what} must be in [0, 1] (or uint8), got [{c.min():.3g}, {c.max():.3g}]")
+    return c
+
+
 def _components(F: np.ndarray, n: int) -> np.ndarray:
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
@@ -79,6 +152,11 @@ def prepare_scan(vertices, faces, *, name: str = "scan") -> tuple[np.ndarray, np
 
     Raises MeshError for no faces, NaN/inf vertices or out-of-range indices, naming ``name``.
     """
+    return _prepare_scan(vertices, faces, name)[:3]
+
+
+def _prepare_scan(vertices, faces, name: str):
+    """:func:`prepare_scan`, plus the kept vertices (old ids, in their new order) and faces (bool)."""
     V = np.asarray(vertices, np.float64)
     F = np.asarray(faces)
     if V.ndim != 2 or V.shape[1] != 3:
@@ -96,12 +174,14 @@ def prepare_scan(vertices, faces, *, name: str = "scan") -> tuple[np.ndarray, np
     notes = []
     lab = _components(F, len(V))
     n_comp = len(np.unique(lab))
+    kept = np.ones(len(F), bool)
     if n_comp > 1:
         tri = V[F]
         area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
         comp_area = np.bincount(lab, weights=area)
         keep = int(np.argmax(comp_area))
-        F = F[lab == keep]
+        kept = lab == keep
+        F = F[kept]
         notes.append(f"{n_comp} connected components; kept the largest ({comp_area[keep] / comp_area.sum():.1%} of the area)")
         log.warning("%s: %s", name, notes[-1])
     used, F = compact(F, len(V))
@@ -127,7 +207,7 @@ def prepare_scan(vertices, faces, *, name: str = "scan") -> tuple[np.ndarray, np
     if sub:
         notes.append(f"{len(F)} faces: training samples a fixed subset of {MAX_TRAIN_FACES} faces")
     return V, F, ScanReport(len(V), len(F), scale, unit, n_comp, len(F), rep.nonmanifold_edges,
-                            rep.boundary_edges, sub, notes)
+                            rep.boundary_edges, sub, notes), used, kept
 
 
 def _train_faces(V, F, rng):
@@ -217,8 +297,11 @@ def _refine_mode(refine) -> str:
 
 
 def scan_landmarks_auto(V, F, *, refine="snap", refine_steps: int = 1500, seed: int = 0,
-                        device="cpu") -> tuple[np.ndarray, dict]:
+                        device="cpu", colors: ScanColors | None = None) -> tuple[np.ndarray, dict]:
     """The 478 FaceMesh landmarks of a scan: 16 views, detection, triangulation, then onto the surface.
+
+    ``colors`` (:class:`ScanColors`, checked against V and F): the renders show the scan's own
+    colour; without, a uniform skin tone.
 
     ``refine``: "snap" (default) moves each triangulated point to the closest scan point;
     "embedding" (or True) is the paper's eq. 7 refinement through the scan's own sphere embedding
@@ -235,8 +318,9 @@ def scan_landmarks_auto(V, F, *, refine="snap", refine_steps: int = 1500, seed: 
     mode = _refine_mode(refine)
     t0 = time.time()
     cams = default_views(V)
-    mv = detect_landmarks_multiview(V, F, cams)
-    info = {"views_detected": int(mv.detected.sum()), "views": len(cams),
+    colors = ScanColors() if colors is None else colors.checked(len(V), len(F))
+    mv = detect_landmarks_multiview(V, F, cams, **colors.render_kwargs())
+    info = {"views_detected": int(mv.detected.sum()), "views": len(cams), "colour": colors.kind,
             "triangulated": int(mv.valid.sum()), "refine": mode,
             "triangulation_reproj_px_median": float(np.nanmedian(mv.triangulation.reproj_error_px))}
     P = np.where(mv.valid[:, None], mv.points3d, np.nan).astype(np.float64)
@@ -290,10 +374,12 @@ def project_registration(template, vertices, scan_V, scan_F, **options):
 def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10000, seed: int = 0,
              device="cpu", refine_landmarks="snap", template_landmarks="auto", prior="default",
              project="scan", refine_iterations: int = REFINE_ITERATIONS, progress_callback=None, name: str = "scan",
-             **train_options) -> Registration:
+             colors: ScanColors | None = None, **train_options) -> Registration:
     """Register the template's skin to a scan.
 
     ``landmarks``: "auto" or a (478, 3) array in the scan's units (NaN = missing).
+    ``colors``: the scan's vertex colours or texture (:class:`ScanColors`), shown in the automatic
+    landmarks' renders; None renders it in a uniform skin tone. Not used with given landmarks.
     ``refine_landmarks``: how auto landmarks are put on the surface (see :func:`scan_landmarks_auto`).
     ``template_landmarks``: the template side of L_lmks. "defined" is the template's own 478
     points; "facemesh" the same points as FaceMesh finds them on the template
@@ -337,11 +423,16 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
         raise InputError(f"template_landmarks must be one of {TEMPLATE_LANDMARKS}, got {template_landmarks!r}")
     _check_refine_iterations(refine_iterations)  # before the training, not after it
     tpl = template or default_template()
-    V, F, rep = prepare_scan(scan_V, scan_F, name=name)
+    V, F, rep, used, kept = _prepare_scan(scan_V, scan_F, name)
+    if colors is not None:  # against the scan as given, then cut as the scan was
+        colors = colors.checked(len(scan_V), len(scan_F), name).subset(used, kept)
     if isinstance(landmarks, str):
         if landmarks != "auto":
             raise InputError(f"landmarks must be 'auto' or an array (478, 3), got {landmarks!r}")
-        P, lm_info = scan_landmarks_auto(V, F, refine=refine_landmarks, seed=seed, device=device)
+        P, lm_info = scan_landmarks_auto(V, F, refine=refine_landmarks, seed=seed, device=device,
+                                         colors=colors)
+        if colors is not None:
+            lm_info["colour_source"] = colors.source
     else:
         P = np.asarray(landmarks, np.float64) * rep.unit_scale
         check_shape(P, "landmarks", (478, 3))
@@ -460,15 +551,74 @@ def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int
     return sim.invert(x)
 
 
-def register_file(scan_path, out_dir, **kw) -> Registration:
-    """Load a scan (OBJ/PLY/GLB/STL), register it and save the results into ``out_dir``."""
+def scan_colors(mesh, path) -> ScanColors | None:
+    """The colour a loaded scan (:class:`~sphear_core.io.mesh.MeshData` from ``path``) carries: its
+    vertex colours, or its base-colour texture read from disk; None when it has neither. A texture
+    the file names but that is missing or unreadable is logged and left out (the geometry still
+    registers); the returned colours' ``source`` says why."""
+    if mesh.vertex_colors is not None:
+        return ScanColors(vertex_colors=mesh.vertex_colors, source=f"vertex colours of {Path(path).name}")
+    if mesh.texture_path is None or mesh.uv is None:
+        return None
+    tex_path = Path(mesh.texture_path)
+    if not tex_path.is_absolute():
+        tex_path = Path(path).parent / tex_path
+    try:
+        image = read_image(tex_path)
+    except (OSError, InputError) as e:
+        log.warning("%s: texture left out of the landmark renders: %s", path, e)
+        return ScanColors(source=f"none: texture {tex_path.name} unreadable ({e})")
+    return ScanColors(uv=mesh.uv, face_uv=mesh.face_uv, texture=image, source=f"texture {tex_path.name}")
+
+
+def read_image(path) -> np.ndarray:
+    """An 8-bit or float colour image (H, W, C), row 0 at the top: PNGs by the project's reader,
+    other formats (JPEG, TIFF, EXR, ...) through OpenImageIO. Raises InputError naming the file."""
+    from sphear_core.io.png import read_png
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such image file")
+    if path.suffix.lower() == ".png":
+        try:
+            return read_png(path)
+        except InputError:
+            pass  # a PNG the small reader does not handle (16-bit, interlaced, palette)
+    try:
+        import OpenImageIO as oiio
+    except ImportError as e:
+        raise InputError(f"{path}: reading {path.suffix} images needs OpenImageIO (pip install OpenImageIO)") from e
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise InputError(f"{path}: not a readable image ({oiio.geterror()})")
+    try:
+        fmt = oiio.UINT8 if inp.spec().format == oiio.UINT8 else oiio.FLOAT
+        pixels = inp.read_image(fmt)
+    finally:
+        inp.close()
+    if pixels is None or getattr(pixels, "ndim", 0) != 3:
+        raise InputError(f"{path}: could not read the image's pixels")
+    if pixels.dtype != np.uint8:
+        pixels = np.clip(np.nan_to_num(pixels, nan=0.0), 0.0, 1.0)
+    return pixels
+
+
+def register_file(scan_path, out_dir, *, use_colors: bool = False, **kw) -> Registration:
+    """Load a scan (OBJ/PLY/GLB/STL), register it and save the results into ``out_dir``.
+
+    ``use_colors``: the automatic landmarks' renders show the scan's vertex colours or texture
+    (:func:`scan_colors`) when it has them. Off by default: the template side of the landmarks is
+    found on untextured renders, and on three benchmark targets painted with lips, brows and lash
+    lines, colour on the scan side alone raised the landmark error from 2.67 to 3.12 mm (the same
+    painting on both sides: 2.57 mm; docs/registration.md)."""
     from sphear_core.io.mesh import load_mesh
 
     m = load_mesh(scan_path)
     lm = kw.pop("landmarks", "auto")
     if isinstance(lm, (str, Path)) and str(lm) != "auto":
         lm = np.load(lm, allow_pickle=False)
-    reg = register(m.vertices, m.faces, landmarks=lm, name=Path(scan_path).name, **kw)
+    colors = scan_colors(m, scan_path) if use_colors and isinstance(lm, str) else None
+    reg = register(m.vertices, m.faces, landmarks=lm, name=Path(scan_path).name, colors=colors, **kw)
     reg.save(out_dir)
     return reg
 
