@@ -274,7 +274,28 @@ def test_template_build_is_deterministic_and_matches_committed_asset(tmp_path, s
 
     from sphear_core.template.build import main
 
+    from sphear_core.template.template import load_template
+
     assert main(["--shared", str(shared_data), "--out", str(tmp_path)]) == 0
     built = (tmp_path / "template.npz").read_bytes()
     committed = template.path.read_bytes()
-    assert hashlib.sha256(built).hexdigest() == hashlib.sha256(committed).hexdigest()
+    if hashlib.sha256(built).hexdigest() == hashlib.sha256(committed).hexdigest():
+        return
+    # Not the same bytes: on another CPU, BLAS and SIMD round differently (seen on an AVX-512
+    # Xeon, stop 16: one skinning weight 5e-10 apart, and 11 landmarks that lie exactly on an edge
+    # attached to the face on its other side, 0.2 um apart). The topology must still be identical,
+    # and every number the same to within that rounding.
+    new, old = load_template(tmp_path / "template.npz"), template
+    assert new.hash == old.hash and sorted(new.arrays) == sorted(old.arrays)
+    for k, a in new.arrays.items():
+        b = old.arrays[k]
+        if k in ("landmarks478_face", "landmarks478_bary"):
+            continue  # compared as positions below
+        assert a.shape == b.shape and a.dtype == b.dtype, k
+        if a.dtype.kind == "f":
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-6, err_msg=k)
+        else:
+            assert np.array_equal(a, b), k
+    V = old.vertices.astype(np.float64)
+    moved = np.linalg.norm(new.landmark_points(V, "478") - old.landmark_points(V, "478"), axis=1)
+    assert moved.max() < 1e-6, moved.max()
