@@ -67,8 +67,7 @@ class ScanReport:
 
 @dataclass(frozen=True)
 class ScanColors:
-    """A scan's surface colour, which the automatic landmarks' renders show (a real scan's texture
-    is what FaceMesh reads best): per-vertex ``vertex_colors`` (V, 3|4) in [0, 1] or uint8, or a
+    """A scan's surface colour, for the automatic landmarks' renders to show: per-vertex ``vertex_colors`` (V, 3|4) in [0, 1] or uint8, or a
     texture: ``uv`` (Vt, 2) with origin bottom-left, ``face_uv`` (F, 3) and ``texture``
     (H, W, 3|4) uint8 or float in [0, 1] with row 0 at the top. ``source`` says where it came from."""
 
@@ -608,9 +607,9 @@ def register_file(scan_path, out_dir, *, use_colors: bool = False, **kw) -> Regi
 
     ``use_colors``: the automatic landmarks' renders show the scan's vertex colours or texture
     (:func:`scan_colors`) when it has them. Off by default: the template side of the landmarks is
-    found on untextured renders, and on three benchmark targets painted with lips, brows and lash
-    lines, colour on the scan side alone raised the landmark error from 2.67 to 3.12 mm (the same
-    painting on both sides: 2.57 mm; docs/registration.md)."""
+    found on untextured renders, and on 10 benchmark targets painted with lips, brows and lash
+    lines, colour on the scan side alone raised the landmark error from 2.68 to 3.27 mm (the same
+    paint on both sides: 2.61 mm; ``benchmarks/landmark_colors.py``, docs/registration.md)."""
     from sphear_core.io.mesh import load_mesh
 
     m = load_mesh(scan_path)
