@@ -273,7 +273,6 @@ def test_template_build_is_deterministic_and_matches_committed_asset(tmp_path, s
     import hashlib
 
     from sphear_core.template.build import main
-
     from sphear_core.template.template import load_template
 
     assert main(["--shared", str(shared_data), "--out", str(tmp_path)]) == 0
