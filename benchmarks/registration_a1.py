@@ -55,6 +55,8 @@ def main(argv=None) -> int:
     ap.add_argument("--adaptive", type=float, default=0.0,
                     help="fraction of the samples drawn where the error is (TrainConfig.adaptive_sampling; not in the paper)")
     ap.add_argument("--lr-warmup", type=int, default=0, help="linear learning-rate warm-up steps (not in the paper)")
+    ap.add_argument("--rff-sigma", type=float, default=None,
+                    help="relu_rff's Fourier-feature scale (default: siren.RFF_SIGMA); relu_rff runs are keyed /sigmaS")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "registration_a1.json"))
     args = ap.parse_args(argv)
@@ -62,6 +64,7 @@ def main(argv=None) -> int:
 
     from sphear_core.registration import fit_single
     from sphear_core.registration.sampling import sample_surface
+    from sphear_core.registration.siren import RFF_SIGMA
     from sphear_core.template.sources import load_ict
 
     torch.set_num_threads(args.threads)
@@ -78,12 +81,16 @@ def main(argv=None) -> int:
                 key += f"/warmup{args.lr_warmup}"
             if args.adaptive:
                 key += f"/adaptive{args.adaptive:g}"
+            sigma = {}
+            if arch == "relu_rff":  # keyed by its scale (runs before stop 16 used 8, now /sigma8)
+                sigma = {"rff_sigma": RFF_SIGMA if args.rff_sigma is None else args.rff_sigma}
+                key += f"/sigma{sigma['rff_sigma']:g}"
             if key in done["runs"]:
                 continue
             t0 = time.time()
             emb = fit_single(V, F, steps=args.steps, arch=arch, lr=args.lr, w_reg_start=args.w_reg_start, seed=0,
                              n_surface=args.n_surface, hessian_every=args.hessian_every, lr_warmup=args.lr_warmup,
-                             adaptive_sampling=args.adaptive)
+                             adaptive_sampling=args.adaptive, **sigma)
             R = emb.reconstruct(V.astype(np.float32)).astype(np.float64)
             err = np.linalg.norm(R - V, axis=1) * 1e3
             # and at area-uniform points the training never saw (the vertex mean weights ICT's
@@ -92,7 +99,8 @@ def main(argv=None) -> int:
             err_s = np.linalg.norm(emb.reconstruct(S.astype(np.float32)) - S, axis=1) * 1e3
             row = {"surface": sname, "arch": arch, "steps": args.steps, "vertices": len(V),
                    "n_surface": args.n_surface, "hessian_every": args.hessian_every, "lr_warmup": args.lr_warmup,
-                   "adaptive_sampling": args.adaptive,
+                   "adaptive_sampling": args.adaptive, **({"rff_sigma": emb.info["config"]["rff_sigma"]}
+                                                          if arch == "relu_rff" else {}),
                    "reconstruction_mm_mean": float(err.mean()), "reconstruction_mm_median": float(np.median(err)),
                    "reconstruction_mm_p99": float(np.percentile(err, 99)),
                    "reconstruction_mm_surface_mean": float(err_s.mean()),
@@ -104,13 +112,14 @@ def main(argv=None) -> int:
             out.write_text(json.dumps(done, indent=1))
             print(json.dumps(row), flush=True)
     print(f"\n{'surface':18s} {'arch':9s} {'steps':>6s} {'N_s':>5s} {'H every':>7s} {'rec mean':>9s} {'median':>7s} "
-          f"{'p99':>7s} {'surface':>7s} {'normal':>7s} {'warmup':>6s} {'adapt':>5s} {'sec':>6s}")
+          f"{'p99':>7s} {'surface':>7s} {'normal':>7s} {'warmup':>6s} {'adapt':>5s} {'sigma':>5s} {'sec':>6s}")
     for row in done["runs"].values():
         print(f"{row['surface']:18s} {row['arch']:9s} {row['steps']:6d} {row.get('n_surface', 512):5d} "
               f"{row.get('hessian_every', 1):7d} {row['reconstruction_mm_mean']:9.3f} "
               f"{row['reconstruction_mm_median']:7.3f} {row['reconstruction_mm_p99']:7.2f} "
               f"{row.get('reconstruction_mm_surface_mean', float('nan')):7.3f} {row['normal_deg_mean']:7.2f} "
-              f"{row.get('lr_warmup', 0):6d} {row.get('adaptive_sampling', 0.0):5.2f} {row['seconds']:6.0f}")
+              f"{row.get('lr_warmup', 0):6d} {row.get('adaptive_sampling', 0.0):5.2f} "
+              f"{row['rff_sigma'] if 'rff_sigma' in row else '-':>5} {row['seconds']:6.0f}")
     print(f"wrote {out}")
     return 0
 

@@ -30,6 +30,7 @@ from torch import nn
 from sphear_core._checks import as_float_array, as_index_array
 from sphear_core.errors import InputError, MeshError, ModelFileError, ShapeError
 from sphear_core.registration.siren import (
+    RFF_SIGMA,
     Modulation,
     Modulator,
     ResidualMLP,
@@ -115,7 +116,7 @@ class SphereEmbedding(nn.Module):
 
     def __init__(self, *, modulated: bool = True, modulation: str = "hidden", arch: str = "siren",
                  hidden: int = 128, n_hidden: int = 5, omega0: float = 30.0, omega0_hidden: float = 30.0,
-                 code_dim: int = 3, rff_sigma: float = 8.0, last_scale: float = 1e-2,
+                 code_dim: int = 3, rff_sigma: float = RFF_SIGMA, last_scale: float = 1e-2,
                  generator: torch.Generator | None = None):
         super().__init__()
         gen = generator if generator is not None else torch.Generator().manual_seed(0)

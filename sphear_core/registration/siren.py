@@ -35,6 +35,12 @@ except ImportError as exc:  # pragma: no cover - exercised only without torch
 from sphear_core.errors import InputError, ShapeError
 
 ARCHS = ("siren", "relu", "relu_rff")
+# relu_rff's Fourier-feature scale (inputs are normalised to the unit ball). Chosen on the A.1
+# surface (ICT re-tessellated at 2 mm, benchmarks/registration_a1.py --rff-sigma): mean
+# reconstruction error for sigma 1 / 2 / 4 / 8, 3000 steps: 0.57 / 0.50 / 0.59 / 1.81 mm (ReLU
+# alone 0.70); 10k steps: 0.44 / 0.33 / 0.32 / 0.92 mm (ReLU 0.53). 8, the earlier default, was
+# not validated and made relu_rff worse than plain ReLU.
+RFF_SIGMA = 2.0
 MODULATIONS = ("hidden", "output")
 
 #: the 6 unique (i, j) pairs of a symmetric 3x3 Hessian, in channel order
@@ -77,7 +83,7 @@ class ResidualMLP(nn.Module):
 
     def __init__(self, *, arch: str = "siren", in_dim: int = 3, hidden: int = 128, n_hidden: int = 5,
                  out_dim: int = 3, omega0: float = 30.0, omega0_hidden: float = 30.0,
-                 last_scale: float = 1e-2, rff_features: int = 128, rff_sigma: float = 8.0,
+                 last_scale: float = 1e-2, rff_features: int = 128, rff_sigma: float = RFF_SIGMA,
                  generator: torch.Generator | None = None):
         super().__init__()
         if arch not in ARCHS:

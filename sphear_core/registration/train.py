@@ -71,7 +71,7 @@ from sphear_core.registration.embedding import (
 )
 from sphear_core.registration.losses import lmks_loss, lr_schedule, rec_residual, reg_loss, w_reg_schedule
 from sphear_core.registration.sampling import TorchSurfaceSampler, check_mesh, sample_sphere_torch
-from sphear_core.registration.siren import Modulation, hessian_frobenius_sq
+from sphear_core.registration.siren import RFF_SIGMA, Modulation, hessian_frobenius_sq
 
 log = logging.getLogger(__name__)
 
@@ -108,7 +108,7 @@ class TrainConfig:
     omega0_hidden: float = 30.0
     hidden: int = 128
     n_hidden: int = 5
-    rff_sigma: float = 8.0
+    rff_sigma: float = RFF_SIGMA
     last_scale: float = 1e-2
     adaptive_sampling: float = 0.0
     adaptive_every: int = 100
