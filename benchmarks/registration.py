@@ -4,16 +4,18 @@ Targets are ICT-FaceKit identities (neutral, and with random sparse ARKit expres
 re-tessellated at 2 mm to an unrelated topology, in three variants: clean, scanner-like noise
 (sigma 0.2 mm) and holes (under the chin and at both ears). Ground-truth correspondence of every
 template skin vertex is known exactly (the template was built on ICT's surface). MakeHuman targets
-(``mh_clean``, ``mh_noise``, ``mh_holes``: random macro/detail mixes of hm08, neutral, cut and
-re-tessellated the same way, the holes placed from the ground truth of the template's chin and
-ears) have no exact correspondence: their ground truth is the committed template -> hm08 map
+(``mh_clean``, ``mh_noise``, ``mh_holes``: random macro/detail mixes of hm08, neutral or with a
+sparse random mix of MakeHuman's expression units (``--kinds``; stop 15 and before: neutral
+only), cut and re-tessellated the same way, the holes placed from the ground truth of the
+template's chin and ears) have no exact correspondence: their ground truth is the committed template -> hm08 map
 (built by this registration, so it favours SR), and every method is also scored against the older
 NR-ICP map (``corr_face_mean_vs_nricp_map``, which favours NR-ICP). All methods get the same
 automatic landmarks (16 views, FaceMesh, triangulation, surface refinement).
 
     python benchmarks/registration.py --n 5 --variants clean noise holes --steps 2000 --threads 1 --out DIR &
     python benchmarks/registration.py --n 5 --variants clean noise holes --steps 2000 --threads 1 --out DIR
-    python benchmarks/registration.py --n 5 --variants mh_clean mh_noise mh_holes --steps 2000 --threads 1 --out DIR
+    python benchmarks/registration.py --n 5 --variants mh_clean mh_noise mh_holes --kinds neutral --steps 2000 --threads 1 --out DIR
+    python benchmarks/registration.py --n 6 --variants mh_clean --kinds expr --steps 2000 --threads 1 --out DIR2
 
 Per-target results are cached as JSON (the benchmark resumes, and several processes may share
 one ``--out`` to use more cores: each claims a target with a lock file). The script prints a
@@ -45,7 +47,7 @@ from sphear_core.template.sources import load_ict  # noqa: E402
 from sphear_core.template.template import load_template  # noqa: E402
 
 FACE_PARTS = ("face", "lips", "ear_left", "ear_right")
-# ICT-FaceKit targets (exact ground truth), then MakeHuman mixes (neutral only; ground truth through a map)
+# ICT-FaceKit targets (exact ground truth), then MakeHuman mixes (ground truth through a map)
 VARIANTS = ("clean", "noise", "holes", "mh_clean", "mh_noise", "mh_holes")  # appended: a variant's seeds are its index
 METHODS = ("sr", "sr_proj", "sr_refine", "procrustes", "nricp", "dt")
 LABELS = {"sr": "SR (ours)", "sr_proj": "SR + projection", "sr_refine": "SR + ICP refine", "procrustes": "Procrustes",
@@ -205,7 +207,7 @@ def _target(template, ict, idx, variant, expression, name):
     if variant.startswith("mh_"):
         mh, blender, sr_map, nricp_map = _makehuman(template)
         return make_mh_target(mh, template, sr_map, rng, name=name, variant=variant[3:], blender=blender,
-                              other_maps={"nricp_map": nricp_map})
+                              other_maps={"nricp_map": nricp_map}, expression=expression)
     return make_target(ict, template, rng, name=name, expression=expression, variant=variant)
 
 
@@ -373,7 +375,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, default=5, help="targets per variant and expression state (neutral/expr)")
     ap.add_argument("--variants", nargs="+", default=["clean", "noise", "holes"], choices=VARIANTS,
-                    help="ICT-FaceKit clean / noise / holes; MakeHuman mh_clean / mh_noise / mh_holes (neutral only)")
+                    help="ICT-FaceKit clean / noise / holes; MakeHuman mh_clean / mh_noise / mh_holes")
+    ap.add_argument("--kinds", default="both", choices=("both", "neutral", "expr"),
+                    help="neutral targets, targets with a random expression, or both (default)")
     ap.add_argument("--start", type=int, default=0, help="first target index (targets start .. start + n - 1)")
     ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     ap.add_argument("--steps", type=int, default=3000, help="spherical registration steps")
@@ -423,11 +427,11 @@ def main(argv=None) -> int:
     # variant with about the same number of finished targets
     for i in range(args.start, args.start + args.n):
         for variant in args.variants:
-            for expression in (False,) if variant.startswith("mh_") else (False, True):
+            for expression in (False, True) if args.kinds == "both" else (args.kinds == "expr",):
                 r = run_target(template, ict, i, variant, expression, args, cache)
                 if r is not None and r["methods"]:  # (none yet: a cached target whose methods were removed)
                     results.append(r)
-    n_wanted = args.n * sum(1 if v.startswith("mh_") else 2 for v in args.variants)
+    n_wanted = args.n * len(args.variants) * (2 if args.kinds == "both" else 1)
     print(f"{len(results)} of {n_wanted} targets finished")
     if not results:
         return 1

@@ -142,6 +142,30 @@ def test_makehuman_benchmark_target_has_its_ground_truth_on_the_scan(template, m
         assert ExactSurfaceProjector(holes.vertices, holes.faces).project(ear[None])[3][0] > 5e-3, part
     with pytest.raises(ValueError, match="bumps"):
         make_mh_target(mh, template, m, np.random.default_rng(3), name="mh", variant="bumps")
+    # with an expression: the same identity (drawn first), its mouth moved by the expression units
+    # and the back of the head not; the ground truth stays on the scan
+    expr = make_mh_target(mh, template, m, np.random.default_rng(3), name="mh", expression=True)
+    assert expr.info["macro"] == t.info["macro"] and len(expr.info["expression"]) == 3
+    assert t.info["expression"] == {}
+    moved = np.linalg.norm(expr.gt_vertices - t.gt_vertices, axis=1)
+    lips = np.intersect1d(template.part_vertices("lips"), np.nonzero(t.gt_valid)[0])
+    scalp = np.intersect1d(template.part_vertices("scalp"), np.nonzero(t.gt_valid)[0])
+    assert moved[lips].max() > 1e-3 and np.median(moved[scalp]) < 1e-4, (moved[lips].max(), np.median(moved[scalp]))
+    d = ExactSurfaceProjector(expr.vertices, expr.faces).project(expr.gt_vertices[expr.gt_valid])[3]
+    assert np.median(d) < 2e-4
+
+
+def test_makehuman_expression_units_blend_by_ethnic_mix(mh):
+    from sphear_core.errors import InputError
+    from sphear_core.geometry.makehuman import MacroParams, MakeHumanBlender
+
+    b = MakeHumanBlender(mh)
+    units = b.expression_units
+    assert "mouth-open" in units and "eye-left-closure" in units and len(units) >= 30
+    w = b.expression_weights(MacroParams(african=0.25, asian=0.0, caucasian=0.75), {"mouth-open": 0.8})
+    assert w == pytest.approx({"expression/units/african/mouth-open": 0.2, "expression/units/caucasian/mouth-open": 0.6})
+    with pytest.raises(InputError, match="no expression unit 'smile'"):
+        b.expression_weights(MacroParams(), {"smile": 1.0})
 
 
 def test_data_cli_uses_the_committed_map_and_keeps_its_copy_on_resume(tmp_path, shared_data, caplog):

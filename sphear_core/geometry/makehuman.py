@@ -57,6 +57,7 @@ log = logging.getLogger(__name__)
 _PAIRS = (("decr", "incr"), ("in", "out"), ("down", "up"), ("backward", "forward"),
           ("concave", "convex"), ("compress", "uncompress"), ("r", "l"))
 _EXCLUDED_PREFIXES = ("macrodetails/", "expression/", "head/head-trans-")
+EXPRESSION_PREFIX = "expression/units/"
 
 
 @dataclass(frozen=True)
@@ -258,6 +259,29 @@ class MakeHumanBlender:
 
     def identity_vertices(self, ident: MakeHumanIdentity) -> np.ndarray:
         return self.vertices(self.identity_weights(ident))
+
+    @property
+    def expression_units(self) -> tuple[str, ...]:
+        """MakeHuman's facial expression units (``mouth-open``, ``eyebrows-left-up``, ...): those it
+        has for every ethnic group (``expression/units/<group>/<unit>``)."""
+        per = [{n[len(EXPRESSION_PREFIX) + len(e) + 1:] for n in self.target_names
+                if n.startswith(f"{EXPRESSION_PREFIX}{e}/")} for e in ETHNICS]
+        return tuple(sorted(set.intersection(*per)))
+
+    def expression_weights(self, macro: MacroParams, units: dict) -> dict[str, float]:
+        """Target weights of expression ``units`` {unit: weight} on an identity with ``macro``: each
+        unit's per-group targets blended by the identity's ethnic proportions, as MakeHuman does."""
+        known = set(self.expression_units)
+        w: dict[str, float] = {}
+        for unit, v in units.items():
+            if unit not in known:
+                raise InputError(f"MakeHuman has no expression unit {unit!r}")
+            for e in ETHNICS:
+                p = float(getattr(macro, e))
+                if p > 0:
+                    n = f"{EXPRESSION_PREFIX}{e}/{unit}"
+                    w[n] = w.get(n, 0.0) + p * float(v)
+        return w
 
     def default_vertices(self) -> np.ndarray:
         """The default MakeHuman character (all macros at their defaults, no details), (V, 3)."""

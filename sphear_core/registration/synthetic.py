@@ -42,15 +42,25 @@ def ict_head(ict, identity: np.ndarray | None = None, expression: dict | None = 
     return V
 
 
-def random_expression(rng: np.random.Generator, ict, k: int = 3) -> dict:
-    """A sparse random ARKit mix: k shapes with weights in [0.3, 1] (jawOpen capped at 0.5)."""
-    names = [n for n in ict.expression_names if not n.startswith("Pupil")]
+def _sparse_mix(rng: np.random.Generator, names: list, k: int, cap_half: str) -> dict:
+    """k of ``names`` with weights drawn in [0.3, 1], ``cap_half`` capped at 0.5."""
     pick = rng.choice(len(names), size=k, replace=False)
     out = {}
     for i in pick:
         w = float(rng.uniform(0.3, 1.0))
-        out[names[i]] = min(w, 0.5) if names[i] == "jawOpen" else w
+        out[names[i]] = min(w, 0.5) if names[i] == cap_half else w
     return out
+
+
+def random_expression(rng: np.random.Generator, ict, k: int = 3) -> dict:
+    """A sparse random ARKit mix: k shapes with weights in [0.3, 1] (jawOpen capped at 0.5)."""
+    return _sparse_mix(rng, [n for n in ict.expression_names if not n.startswith("Pupil")], k, "jawOpen")
+
+
+def random_mh_expression(rng: np.random.Generator, units, k: int = 3) -> dict:
+    """A sparse random mix of MakeHuman expression ``units``: k with weights in [0.3, 1] (mouth-open
+    capped at 0.5, like ICT's jawOpen; the neck's platysma left out: it moves the neck, not the face)."""
+    return _sparse_mix(rng, [u for u in units if u != "neck-platysma"], k, "mouth-open")
 
 
 def retessellate(V: np.ndarray, F: np.ndarray, edge: float, open_V: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -113,8 +123,11 @@ def make_target(ict, template, rng: np.random.Generator, *, name: str, expressio
 
 
 def make_mh_target(mh, template, source_map, rng: np.random.Generator, *, name: str, variant: str = "clean",
-                   edge: float = 2.0e-3, noise_m: float = 0.2e-3, blender=None, other_maps=None) -> Target:
+                   edge: float = 2.0e-3, noise_m: float = 0.2e-3, blender=None, other_maps=None,
+                   expression: bool = False) -> Target:
     """One MakeHuman benchmark target: a random macro/detail mix of hm08 (the G dataset's sampler),
+    with ``expression`` a sparse random mix of MakeHuman's expression units on it
+    (:func:`random_mh_expression`, drawn after the identity),
     its head cut at the template's neck plane with the openings closed (``source_maps.mh_scan``),
     re-tessellated at ``edge`` like the ICT targets; ``variant`` clean, noise or holes (cut like
     the ICT targets': under the chin, placed from the ground truth of the template's chin
@@ -135,10 +148,15 @@ def make_mh_target(mh, template, source_map, rng: np.random.Generator, *, name: 
         raise ValueError(f"MakeHuman targets come clean, with noise or with holes, not {variant!r}")
     blender = blender or MakeHumanBlender(mh)
     ident = blender.sample_identity(rng)
-    V_mh = blender.identity_vertices(ident)
+    weights = blender.identity_weights(ident)
+    expr = random_mh_expression(rng, blender.expression_units) if expression else {}
+    for n, v in blender.expression_weights(ident.macro, expr).items():
+        weights[n] = weights.get(n, 0.0) + v
+    V_mh = blender.vertices(weights)
     Vc, Fc = mh_scan(replace(mh, vertices=V_mh.astype(np.float32)), template)
     U, G = retessellate(Vc, Fc, edge)
-    info = {"source": "makehuman_hm08", "macro": vars(ident.macro), "details": ident.details, "variant": variant,
+    info = {"source": "makehuman_hm08", "macro": vars(ident.macro), "details": ident.details, "expression": expr,
+            "variant": variant,
             "edge_m": edge, "ground_truth": source_map.source_name}
     if variant == "noise":
         U = U + rng.normal(0.0, noise_m, U.shape)
