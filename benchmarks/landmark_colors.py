@@ -73,15 +73,12 @@ def template_paint(template) -> np.ndarray:
 
 
 def painted_surface(template, paint, vertices):
-    """The registration's template surface (outer skin, openings closed by fans) on template vertex
-    positions ``vertices``, with a colour per vertex: the paint, the eye closures a darkened skin
-    ringed by a lash line, the mouth's closure dark red. Returns (V, F, colours)."""
-    from sphear_core.registration.prior import close_openings, outer_skin
+    """The registration's template surface (``prior.template_surface``: outer skin, openings closed
+    by fans) on template vertex positions ``vertices``, with a colour per vertex: the paint, the eye
+    closures a darkened skin ringed by a lash line, the mouth's closure dark red. Returns (V, F, colours)."""
+    from sphear_core.registration.prior import template_surface
 
-    ids, Ft = outer_skin(template)
-    remap = -np.ones(template.n_vertices, np.int64)
-    remap[ids] = np.arange(len(ids))
-    V, F = close_openings(np.asarray(vertices, np.float64)[ids], remap[Ft])
+    V, F, _, ids = template_surface(template, vertices)
     col = np.vstack([paint[ids], np.tile(np.asarray(SKIN_RGB), (len(V) - len(ids), 1))])
     lips = np.isin(ids, template.part_vertices("lips"))
     lm = template.landmark_points(np.asarray(vertices, np.float64), "478")
@@ -117,17 +114,10 @@ def _detect(V, F, colors=None) -> np.ndarray:
 
 def template_side(template, paint=None):
     """FaceMesh's view of the (painted) template, snapped onto it, reliable points only."""
-    from sphear_core.landmarks.template_facemesh import SurfaceLandmarks
-    from sphear_core.ops.proximity import snap_to_surface
-    from sphear_core.template.parts import OUTER_SKIN_PARTS
+    from sphear_core.landmarks.template_facemesh import compute_template_facemesh_landmarks
 
-    V, F, col = painted_surface(template, template_paint(template) if paint is None else paint, template.vertices)
-    P = _detect(V, F, None if paint is None else col)
-    fid = template.part_faces(*OUTER_SKIN_PARTS)
-    _, f, b, _ = snap_to_surface(P, template.vertices, template.faces[fid])
-    ok = np.isfinite(P).all(1)
-    lm = SurfaceLandmarks(np.where(ok, fid[np.maximum(f, 0)], 0), np.where(ok[:, None], b, 1.0 / 3.0), ok)
-    return lm.reliable(template)
+    col = None if paint is None else painted_surface(template, paint, template.vertices)[2]
+    return compute_template_facemesh_landmarks(template, vertex_colors=col).reliable(template)
 
 
 def errors(template, tgt, P, lm) -> np.ndarray:

@@ -61,15 +61,18 @@ class SurfaceLandmarks:
         return np.where(self.valid[:, None], P, np.nan)
 
 
-def compute_template_facemesh_landmarks(template) -> SurfaceLandmarks:
-    """Run the automatic landmark pipeline on the template's outer skin and snap onto it (~15 s)."""
+def compute_template_facemesh_landmarks(template, vertex_colors=None) -> SurfaceLandmarks:
+    """Run the automatic landmark pipeline on the template's outer skin and snap onto it (~15 s).
+
+    ``vertex_colors``: a colour per vertex of the rendered surface (``prior.template_surface``'s V);
+    by default the renders' uniform skin tone (the committed file)."""
     from sphear_core.landmarks.multiview import default_views, detect_landmarks_multiview
     from sphear_core.ops.proximity import snap_to_surface
     from sphear_core.registration.prior import template_surface
     from sphear_core.template.parts import OUTER_SKIN_PARTS
 
     V, F, _, _ = template_surface(template)
-    mv = detect_landmarks_multiview(V, F, default_views(V))
+    mv = detect_landmarks_multiview(V, F, default_views(V), vertex_colors=vertex_colors)
     P = np.where(mv.valid[:, None], mv.points3d.astype(np.float64), np.nan)
     fid = template.part_faces(*OUTER_SKIN_PARTS)
     _, f, b, _ = snap_to_surface(P, template.vertices, template.faces[fid])

@@ -67,9 +67,10 @@ class ScanReport:
 
 @dataclass(frozen=True)
 class ScanColors:
-    """A scan's surface colour, for the automatic landmarks' renders to show: per-vertex ``vertex_colors`` (V, 3|4) in [0, 1] or uint8, or a
-    texture: ``uv`` (Vt, 2) with origin bottom-left, ``face_uv`` (F, 3) and ``texture``
-    (H, W, 3|4) uint8 or float in [0, 1] with row 0 at the top. ``source`` says where it came from."""
+    """A scan's surface colour, for the automatic landmarks' renders to show: per-vertex
+    ``vertex_colors`` (V, 3|4) in [0, 1] or uint8, or a texture: ``uv`` (Vt, 2) with origin
+    bottom-left, ``face_uv`` (F, 3) and ``texture`` (H, W, 3|4) uint8 or float in [0, 1] with row 0
+    at the top. ``source`` says where it came from."""
 
     vertex_colors: np.ndarray | None = None
     uv: np.ndarray | None = None

@@ -53,8 +53,9 @@ def outer_skin(template) -> tuple[np.ndarray, np.ndarray]:
     return np.unique(F), F
 
 
-def template_surface(template):
-    """The surface the registration embeds for the template, and its landmarks.
+def template_surface(template, vertices=None):
+    """The surface the registration embeds for the template, and its landmarks (``vertices``: the
+    template's vertex positions to build it on, (V_template, 3); default its own).
 
     The outer skin (face, lips, ears, scalp, neck), with its openings closed by fans: the neck,
     both eyes and the mouth. Real scans see closed eyes and lips, not the mouth bag or the eye
@@ -64,11 +65,12 @@ def template_surface(template):
     Returns ``(V (N, 3) float64, F (M, 3), landmarks (468, 3), vertex_ids (n_outer,))``: the first
     ``n_outer`` rows of V are template vertices ``vertex_ids``; the rest are the fan centres.
     """
+    X = np.asarray(template.vertices if vertices is None else vertices, np.float64)
     ids, Ft = outer_skin(template)
     remap = -np.ones(template.n_vertices, np.int64)
     remap[ids] = np.arange(len(ids))
-    V, F = close_openings(template.vertices[ids].astype(np.float64), remap[Ft])
-    P = template.landmark_points(template.vertices.astype(np.float64), "478")[:468]
+    V, F = close_openings(X[ids], remap[Ft])
+    P = template.landmark_points(X, "478")[:468]
     return V, F, P, ids
 
 
