@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from sphear_core.errors import InputError
-from sphear_core.registration.pipeline import ScanColors, read_image, scan_colors
+from sphear_core.registration.pipeline import ScanColors, scan_colors
 
 pytestmark = pytest.mark.torch
 
@@ -142,6 +142,87 @@ def test_scan_colours_come_from_the_file(tmp_path):
     assert scan_colors(load_mesh(tmp_path / "plain.ply"), tmp_path / "plain.ply") is None
 
 
+def _glb_to_gltf(glb: bytes, image_uri: str | None = None) -> dict:
+    """A .gltf document holding a GLB's json, with the binary chunk as a data URI and, when
+    given, the first image replaced by ``image_uri``."""
+    import base64
+    import json
+    import struct
+
+    (n_json,) = struct.unpack_from("<I", glb, 12)
+    doc = json.loads(glb[20:20 + n_json])
+    (n_bin,) = struct.unpack_from("<I", glb, 20 + n_json)
+    raw = glb[28 + n_json:28 + n_json + n_bin]
+    doc["buffers"] = [{"byteLength": len(raw), "uri": "data:application/octet-stream;base64," + base64.b64encode(raw).decode()}]
+    if image_uri is not None:
+        doc["images"][0] = {"uri": image_uri}
+    return doc
+
+
+def test_a_glbs_embedded_texture_reaches_the_renders(template, tmp_path, monkeypatch, caplog):
+    import base64
+    import json
+
+    import trimesh
+
+    from sphear_core.io.gltf import save_glb
+    from sphear_core.io.mesh import load_mesh
+    from sphear_core.io.png import encode_png
+    from sphear_core.registration.pipeline import register_file
+
+    s = trimesh.creation.icosphere(subdivisions=2, radius=0.1)
+    V, F = np.asarray(s.vertices), np.asarray(s.faces)
+    uv = np.random.default_rng(6).random((len(V), 2))
+    image = np.random.default_rng(7).integers(0, 256, (6, 10, 3), dtype=np.uint8)
+    save_glb(tmp_path / "head.glb", V, F, uv=uv, base_color_png=encode_png(image))
+    m = load_mesh(tmp_path / "head.glb")
+    assert m.texture_path is None and m.texture_bytes[:4] == b"\x89PNG"
+    c = scan_colors(m, tmp_path / "head.glb")
+    assert c.kind == "texture" and c.source == "texture embedded in head.glb"
+    np.testing.assert_array_equal(c.texture, image)
+    # the uv come back at the vertices (the glb splits no seams here), origin bottom-left
+    np.testing.assert_allclose(c.uv[c.face_uv], uv[F], atol=1e-6)
+
+    # register_file passes it on to the renders
+    V2, F2, n_speck, _ = _head_and_speck(template)
+    uv2 = np.random.default_rng(8).random((len(V2), 2))
+    save_glb(tmp_path / "speck.glb", V2, F2, uv=uv2, base_color_png=encode_png(image))
+    seen = _capture_renders(monkeypatch)
+    with pytest.raises(_Stop):
+        register_file(tmp_path / "speck.glb", tmp_path / "out", template=template, use_colors=True, steps=1)
+    np.testing.assert_array_equal((seen["texture"] * 255).round(), image)
+
+    # a .gltf with the image in a data URI: the JPEG is read through OpenImageIO
+    oiio = pytest.importorskip("OpenImageIO")
+    flat = np.full((8, 8, 3), (200, 40, 30), np.uint8)
+    out = oiio.ImageOutput.create(str(tmp_path / "flat.jpg"))
+    assert out.open(str(tmp_path / "flat.jpg"), oiio.ImageSpec(8, 8, 3, oiio.UINT8))
+    out.write_image(flat)
+    out.close()
+    jpeg = (tmp_path / "flat.jpg").read_bytes()
+    glb = (tmp_path / "head.glb").read_bytes()
+    doc = _glb_to_gltf(glb, "data:image/jpeg;base64," + base64.b64encode(jpeg).decode())
+    (tmp_path / "head.gltf").write_text(json.dumps(doc))
+    c = scan_colors(load_mesh(tmp_path / "head.gltf"), tmp_path / "head.gltf")
+    assert c.kind == "texture" and c.texture.shape == (8, 8, 3)
+    assert np.abs(c.texture.astype(int) - flat).max() <= 3  # JPEG's loss on a flat colour
+
+    # embedded bytes that are no image: the geometry loads, the texture is left out and why is said
+    doc = _glb_to_gltf(glb, "data:image/png;base64," + base64.b64encode(b"\x89PNG\r\n\x1a\n broken").decode())
+    (tmp_path / "broken.gltf").write_text(json.dumps(doc))
+    c = scan_colors(load_mesh(tmp_path / "broken.gltf"), tmp_path / "broken.gltf")
+    assert c.kind == "none" and c.source.startswith("none: texture embedded in broken.gltf unreadable")
+    # an image entry pointing at a buffer view that is not there: logged at load, mesh kept
+    doc = _glb_to_gltf(glb)
+    doc["images"][0] = {"bufferView": 99, "mimeType": "image/png"}
+    (tmp_path / "noview.gltf").write_text(json.dumps(doc))
+    with caplog.at_level("WARNING"):
+        m = load_mesh(tmp_path / "noview.gltf")
+    assert m.texture_bytes is None and len(m.faces) == len(F)
+    assert "embedded texture" in caplog.text and "bufferViews[99]" in caplog.text
+    assert scan_colors(m, tmp_path / "noview.gltf") is None
+
+
 def test_register_file_shows_a_files_colours_only_when_asked(template, tmp_path, monkeypatch):
     from sphear_core.io.mesh import save_mesh
     from sphear_core.registration.pipeline import register_file
@@ -156,23 +237,6 @@ def test_register_file_shows_a_files_colours_only_when_asked(template, tmp_path,
     with pytest.raises(_Stop):
         register_file(tmp_path / "head.ply", tmp_path / "out", template=template, steps=1)
     assert seen["vertex_colors"] is None
-
-
-def test_read_image_reads_other_formats_and_names_bad_files(tmp_path):
-    oiio = pytest.importorskip("OpenImageIO")
-    image = np.zeros((8, 12, 3), np.uint8)
-    image[:4] = (250, 10, 10)  # red on top, black below
-    out = oiio.ImageOutput.create(str(tmp_path / "skin.tif"))
-    assert out.open(str(tmp_path / "skin.tif"), oiio.ImageSpec(12, 8, 3, oiio.UINT8))
-    out.write_image(image)
-    out.close()
-    got = read_image(tmp_path / "skin.tif")
-    np.testing.assert_array_equal(got, image)
-    (tmp_path / "broken.jpg").write_bytes(b"not a jpeg")
-    with pytest.raises(InputError, match="broken.jpg"):
-        read_image(tmp_path / "broken.jpg")
-    with pytest.raises(InputError, match="no such image"):
-        read_image(tmp_path / "missing.png")
 
 
 def test_register_cli_shows_colours_only_when_asked(tmp_path, monkeypatch):

@@ -215,20 +215,38 @@ class GltfReader:
             stack.extend((c, world, depth + 1) for c in reversed(node.get("children", [])))
         return out
 
-    def texture_path(self, material_index) -> Path | None:
-        """Path of the material's base-colour image when it is an external file, else None."""
+    def _base_color_image(self, material_index) -> tuple[int, dict] | tuple[None, None]:
+        """(index, entry) of the material's base-colour image in ``images``, or (None, None)."""
         if material_index is None:
-            return None
+            return None, None
         tex = self._item("materials", material_index).get("pbrMetallicRoughness", {}).get("baseColorTexture")
         if not tex:
-            return None
+            return None, None
         source = self._item("textures", tex.get("index")).get("source")
-        if source is None:
-            return None
-        uri = self._item("images", source).get("uri")
+        return (None, None) if source is None else (source, self._item("images", source))
+
+    def texture_path(self, material_index) -> Path | None:
+        """Path of the material's base-colour image when it is an external file, else None."""
+        uri = (self._base_color_image(material_index)[1] or {}).get("uri")
         if not uri or uri.startswith("data:"):
             return None
         return self.path.parent / urllib.parse.unquote(uri)
+
+    def texture_bytes(self, material_index) -> bytes | None:
+        """The encoded bytes (PNG, JPEG, ...) of the material's base-colour image when the file
+        embeds it, in a buffer view or a data URI; None when it has none or names an external file."""
+        index, image = self._base_color_image(material_index)
+        if image is None:
+            return None
+        if "bufferView" in image:
+            return self.view_bytes(image["bufferView"])
+        uri = image.get("uri") or ""
+        if not uri.startswith("data:"):
+            return None
+        try:
+            return base64.b64decode(uri.split(",", 1)[1], validate=True)
+        except (IndexError, ValueError):
+            raise _fail(self.path, f"images[{index}] has a malformed data URI") from None
 
 
 def _node_matrix(node: dict) -> np.ndarray:
@@ -273,7 +291,7 @@ def load_gltf(path) -> MeshData:
     path = Path(path)
     reader = GltfReader(path)
     verts, faces, uvs, normals, colors = [], [], [], [], []
-    texture = None
+    texture = texture_bytes = None
     base = 0
     for mesh_index, world in reader.scene_meshes():
         mesh = reader._item("meshes", mesh_index)
@@ -316,8 +334,9 @@ def load_gltf(path) -> MeshData:
                 colors.append(c if c.shape[1] == 4 else np.hstack([c, np.ones((n, 1))]))
             else:
                 colors.append(None)
-            if texture is None:
+            if texture is None and texture_bytes is None:
                 texture = reader.texture_path(prim.get("material"))
+                texture_bytes = _embedded_texture(reader, prim.get("material"), where)
     if not faces or base == 0:
         raise _fail(path, "mesh has no faces (no triangle primitives in the scene)")
     vertices = np.concatenate(verts)
@@ -334,7 +353,17 @@ def load_gltf(path) -> MeshData:
         if all(c is None or np.all(c[:, 3] == 1.0) for c in colors):
             col = col[:, :3]
     return check_mesh_arrays(path, vertices, all_faces, uv=uv, face_uv=face_uv, normals=nrm,
-                             vertex_colors=col, texture_path=texture)
+                             vertex_colors=col, texture_path=texture, texture_bytes=texture_bytes)
+
+
+def _embedded_texture(reader: GltfReader, material_index, where: str) -> bytes | None:
+    """An embedded base-colour image's bytes; one the file breaks is logged and left out, as the
+    geometry is still good."""
+    try:
+        return reader.texture_bytes(material_index)
+    except MeshError as e:
+        log.warning("%s: the embedded texture of %s is left out: %s", reader.path, where, e)
+        return None
 
 
 # --------------------------------------------------------------------------------------------

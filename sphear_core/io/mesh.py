@@ -45,6 +45,8 @@ class MeshData:
     normals: (V, 3) float32 unit per-vertex normals from the file, or None.
     vertex_colors: (V, 3) or (V, 4) float32 in [0, 1], or None.
     texture_path: the base-colour image the file refers to (not checked to exist), or None.
+    texture_bytes: the encoded base-colour image (PNG, JPEG, ...) the file embeds (a GLB's buffer
+        view, a data URI), or None.
     """
 
     vertices: np.ndarray
@@ -54,6 +56,7 @@ class MeshData:
     normals: np.ndarray | None = None
     vertex_colors: np.ndarray | None = None
     texture_path: Path | None = None
+    texture_bytes: bytes | None = None
 
 
 # --------------------------------------------------------------------------------------------
@@ -65,7 +68,7 @@ def _fail(path, msg: str) -> MeshError:
 
 
 def check_mesh_arrays(path, vertices, faces, *, uv=None, face_uv=None, normals=None,
-                      vertex_colors=None, texture_path=None) -> MeshData:
+                      vertex_colors=None, texture_path=None, texture_bytes=None) -> MeshData:
     """Validate and convert raw arrays into a MeshData; every error names ``path``.
 
     Used by the readers (on what they parsed) and the writers (on what they are given).
@@ -119,7 +122,7 @@ def check_mesh_arrays(path, vertices, faces, *, uv=None, face_uv=None, normals=N
         if not np.isfinite(c).all():
             raise _fail(path, "vertex_colors contain NaN or inf")
     tex = None if texture_path is None else Path(texture_path)
-    return MeshData(v, f, t, ft, n, c, tex)
+    return MeshData(v, f, t, ft, n, c, tex, None if texture_bytes is None else bytes(texture_bytes))
 
 
 def _indices(path, x, name: str, upper: int) -> np.ndarray:

@@ -46,47 +46,62 @@ def write_png(path, image: np.ndarray) -> Path:
 
 def read_png(path) -> np.ndarray:
     """Read an 8-bit non-interlaced PNG written by :func:`write_png` (or similar) to (H, W, C) uint8."""
-    data = Path(path).read_bytes()
+    return decode_png(Path(path).read_bytes(), path)
+
+
+def decode_png(data: bytes, where="PNG data") -> np.ndarray:
+    """Decode 8-bit non-interlaced grey/RGB/RGBA PNG bytes to (H, W, C) uint8; errors name ``where``."""
     if data[:8] != b"\x89PNG\r\n\x1a\n":
-        raise InputError(f"{path}: not a PNG file")
+        raise InputError(f"{where}: not a PNG file")
     pos, idat, w = 8, b"", None
-    while pos < len(data):
+    while pos + 8 <= len(data):
         (n,) = struct.unpack(">I", data[pos:pos + 4])
         tag = data[pos + 4:pos + 8]
         body = data[pos + 8:pos + 8 + n]
         pos += 12 + n
         if tag == b"IHDR":
+            if len(body) != 13:
+                raise InputError(f"{where}: PNG IHDR chunk is truncated")
             w, h, depth, ctype, _, _, interlace = struct.unpack(">IIBBBBB", body)
             if depth != 8 or interlace or ctype not in (0, 2, 6):
-                raise InputError(f"{path}: only 8-bit non-interlaced grey/RGB/RGBA PNGs are supported")
+                raise InputError(f"{where}: only 8-bit non-interlaced grey/RGB/RGBA PNGs are supported")
             c = {0: 1, 2: 3, 6: 4}[ctype]
         elif tag == b"IDAT":
             idat += body
     if w is None:
-        raise InputError(f"{path}: PNG has no IHDR chunk")
-    raw = np.frombuffer(zlib.decompress(idat), np.uint8).reshape(h, 1 + w * c)
-    out = np.zeros((h, w * c), np.int32)
-    prev = np.zeros(w * c, np.int32)
+        raise InputError(f"{where}: PNG has no IHDR chunk")
+    try:
+        raw = np.frombuffer(zlib.decompress(idat), np.uint8)
+    except zlib.error as e:
+        raise InputError(f"{where}: PNG image data is corrupt ({e})") from None
+    if raw.size != h * (1 + w * c):
+        raise InputError(f"{where}: PNG image data holds {raw.size} bytes, {w}x{h}x{c} needs {h * (1 + w * c)}")
+    raw = raw.reshape(h, 1 + w * c)
+    out = np.zeros((h, w, c), np.uint8)
+    prev = np.zeros((w, c), np.int32)
     for y in range(h):
-        f, line = raw[y, 0], raw[y, 1:].astype(np.int32)
+        f, line = raw[y, 0], raw[y, 1:].astype(np.int32).reshape(w, c)
         if f == 0:
             cur = line
-        elif f == 2:
+        elif f == 1:  # Sub: a running sum along the row, per channel
+            cur = np.cumsum(line, axis=0) & 255
+        elif f == 2:  # Up
             cur = (line + prev) & 255
-        else:  # filters 1, 3, 4 need a per-pixel scan
+        elif f in (3, 4):  # Average, Paeth: each pixel needs the one decoded before it
             cur = np.zeros_like(line)
-            for x in range(w * c):
-                a = cur[x - c] if x >= c else 0
-                b = prev[x]
-                cc = prev[x - c] if x >= c else 0
-                if f == 1:
-                    p = a
-                elif f == 3:
-                    p = (a + b) // 2
+            left = np.zeros(c, np.int32)
+            upleft = np.zeros(c, np.int32)
+            for x in range(w):
+                up = prev[x]
+                if f == 3:
+                    p = (left + up) // 2
                 else:
-                    pa, pb, pc = abs(b - cc), abs(a - cc), abs(a + b - 2 * cc)
-                    p = a if pa <= pb and pa <= pc else (b if pb <= pc else cc)
-                cur[x] = (line[x] + p) & 255
+                    pa, pb, pc = np.abs(up - upleft), np.abs(left - upleft), np.abs(left + up - 2 * upleft)
+                    p = np.where((pa <= pb) & (pa <= pc), left, np.where(pb <= pc, up, upleft))
+                left = cur[x] = (line[x] + p) & 255
+                upleft = up
+        else:
+            raise InputError(f"{where}: PNG row {y} has unknown filter type {int(f)}")
         out[y] = cur
         prev = cur
-    return out.astype(np.uint8).reshape(h, w, c)
+    return out

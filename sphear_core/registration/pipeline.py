@@ -553,54 +553,29 @@ def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int
 
 def scan_colors(mesh, path) -> ScanColors | None:
     """The colour a loaded scan (:class:`~sphear_core.io.mesh.MeshData` from ``path``) carries: its
-    vertex colours, or its base-colour texture read from disk; None when it has neither. A texture
-    the file names but that is missing or unreadable is logged and left out (the geometry still
-    registers); the returned colours' ``source`` says why."""
+    vertex colours, or its base-colour texture (embedded in the file, as a GLB's, or read from
+    disk); None when it has neither. A texture that is missing or unreadable is logged and left
+    out (the geometry still registers); the returned colours' ``source`` says why."""
+    from sphear_core.io.image import decode_image, read_image
+
     if mesh.vertex_colors is not None:
         return ScanColors(vertex_colors=mesh.vertex_colors, source=f"vertex colours of {Path(path).name}")
-    if mesh.texture_path is None or mesh.uv is None:
+    if mesh.uv is None or (mesh.texture_path is None and mesh.texture_bytes is None):
         return None
-    tex_path = Path(mesh.texture_path)
-    if not tex_path.is_absolute():
-        tex_path = Path(path).parent / tex_path
+    what = f"texture embedded in {Path(path).name}"
     try:
-        image = read_image(tex_path)
+        if mesh.texture_bytes is not None:
+            image = decode_image(mesh.texture_bytes, f"{path}: embedded texture")
+        else:
+            tex_path = Path(mesh.texture_path)
+            if not tex_path.is_absolute():
+                tex_path = Path(path).parent / tex_path
+            what = f"texture {tex_path.name}"
+            image = read_image(tex_path)
     except (OSError, InputError) as e:
         log.warning("%s: texture left out of the landmark renders: %s", path, e)
-        return ScanColors(source=f"none: texture {tex_path.name} unreadable ({e})")
-    return ScanColors(uv=mesh.uv, face_uv=mesh.face_uv, texture=image, source=f"texture {tex_path.name}")
-
-
-def read_image(path) -> np.ndarray:
-    """An 8-bit or float colour image (H, W, C), row 0 at the top: PNGs by the project's reader,
-    other formats (JPEG, TIFF, EXR, ...) through OpenImageIO. Raises InputError naming the file."""
-    from sphear_core.io.png import read_png
-
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: no such image file")
-    if path.suffix.lower() == ".png":
-        try:
-            return read_png(path)
-        except InputError:
-            pass  # a PNG the small reader does not handle (16-bit, interlaced, palette)
-    try:
-        import OpenImageIO as oiio
-    except ImportError as e:
-        raise InputError(f"{path}: reading {path.suffix} images needs OpenImageIO (pip install OpenImageIO)") from e
-    inp = oiio.ImageInput.open(str(path))
-    if inp is None:
-        raise InputError(f"{path}: not a readable image ({oiio.geterror()})")
-    try:
-        fmt = oiio.UINT8 if inp.spec().format == oiio.UINT8 else oiio.FLOAT
-        pixels = inp.read_image(fmt)
-    finally:
-        inp.close()
-    if pixels is None or getattr(pixels, "ndim", 0) != 3:
-        raise InputError(f"{path}: could not read the image's pixels")
-    if pixels.dtype != np.uint8:
-        pixels = np.clip(np.nan_to_num(pixels, nan=0.0), 0.0, 1.0)
-    return pixels
+        return ScanColors(source=f"none: {what} unreadable ({e})")
+    return ScanColors(uv=mesh.uv, face_uv=mesh.face_uv, texture=image, source=what)
 
 
 def register_file(scan_path, out_dir, *, use_colors: bool = False, **kw) -> Registration:
