@@ -112,6 +112,32 @@ def _textured_obj(tmp_path, V, F, texture_name="skin.png"):
     return tmp_path / "head.obj"
 
 
+def test_a_large_texture_is_filtered_down_for_the_renders(monkeypatch):
+    import sphear_core.registration.pipeline as pipeline
+
+    monkeypatch.setattr(pipeline, "TEXTURE_MAX_SIDE", 8)
+    tex = np.random.default_rng(9).integers(0, 256, (13, 20, 4), dtype=np.uint8)  # RGBA, 20 wide
+    uv, fuv = np.zeros((3, 2)), np.zeros((2, 3), int)
+    c = ScanColors(uv=uv, face_uv=fuv, texture=tex, source="texture t.png").checked(3, 2)
+    # factor 3 (20 -> 7 columns, 13 -> 5 rows), each pixel the mean of its 3 x 3 block, alpha dropped
+    assert c.texture.shape == (5, 7, 3)
+    assert c.source == "texture t.png (20x13 filtered to 7x5 for the renders)"
+    np.testing.assert_allclose(c.texture[0, 0], tex[:3, :3, :3].reshape(-1, 3).mean(0) / 255, atol=1e-6)
+    # the last block holds row 12 and columns 18-19, the missing row and column repeated
+    corner = tex[[12, 12, 12]][:, [18, 19, 19], :3].reshape(-1, 3).mean(0) / 255
+    np.testing.assert_allclose(c.texture[-1, -1], corner, atol=1e-6)
+    small = ScanColors(uv=uv, face_uv=fuv, texture=tex[:8, :8]).checked(3, 2)
+    assert small.texture.shape == (8, 8, 3) and small.source == "given"  # not larger: kept as it is
+    # float textures are checked before filtering, which could average a fault away
+    bad = tex[..., :3] / 255.0
+    bad[0, 0, 0] = 2.0
+    with pytest.raises(InputError, match=r"texture must be in \[0, 1\]"):
+        ScanColors(uv=uv, face_uv=fuv, texture=bad).checked(3, 2)
+    bad[0, 0, 0] = np.nan
+    with pytest.raises(InputError, match="texture contain NaN"):
+        ScanColors(uv=uv, face_uv=fuv, texture=bad).checked(3, 2)
+
+
 def test_scan_colours_come_from_the_file(tmp_path):
     import trimesh
 

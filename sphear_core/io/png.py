@@ -50,7 +50,10 @@ def read_png(path) -> np.ndarray:
 
 
 def decode_png(data: bytes, where="PNG data") -> np.ndarray:
-    """Decode 8-bit non-interlaced grey/RGB/RGBA PNG bytes to (H, W, C) uint8; errors name ``where``."""
+    """Decode 8-bit non-interlaced grey/RGB/RGBA PNG bytes to (H, W, C) uint8; errors name ``where``.
+
+    Rows stored with the Average or Paeth filter are undone pixel by pixel in Python, slow for
+    large images: :func:`sphear_core.io.image.read_image` uses OpenImageIO when it is installed."""
     if data[:8] != b"\x89PNG\r\n\x1a\n":
         raise InputError(f"{where}: not a PNG file")
     pos, idat, w = 8, b"", None

@@ -32,6 +32,7 @@ log = logging.getLogger(__name__)
 MIN_LANDMARKS = 100  # of the 468 skin landmarks
 REFINE_ITERATIONS = 12  # non-rigid ICP rounds after the embedding (register's default; see refine_nricp)
 COVER_POINTS = 65536  # scan points at most that the ICP's coverage term looks at (refine_nricp)
+TEXTURE_MAX_SIDE = 2048  # larger scan textures are box-filtered down for the landmark renders (512 px views)
 MAX_TRAIN_FACES = 2_000_000  # larger scans are subsampled to a point set for training
 HEAD_SIZE_M = (0.12, 0.8)  # plausible bounding-box diagonal of a head scan in metres
 # Weight of the deformation-smoothness term (train.py, not in the paper; w_def=0 is the paper's
@@ -104,8 +105,15 @@ class ScanColors:
         check_shape(t, f"{name}: texture", (None, None, None))
         if t.shape[2] in (1, 2):  # grey, grey + alpha
             t = t[..., :1].repeat(3, axis=2)
+        t, source = t[..., :3] if t.shape[2] == 4 else t, self.source
+        if max(t.shape[:2]) > TEXTURE_MAX_SIDE:
+            if t.dtype != np.uint8 and t.size and not (t.min() >= 0.0 and t.max() <= 1.0):  # NaN fails too
+                _unit_rgb(t, f"{name}: texture")  # raises, naming the fault (the filter would hide it)
+            small = _shrink_texture(t, TEXTURE_MAX_SIDE)
+            source += f" ({t.shape[1]}x{t.shape[0]} filtered to {small.shape[1]}x{small.shape[0]} for the renders)"
+            t = small / np.float32(255.0) if t.dtype == np.uint8 else small
         return ScanColors(uv=uv, face_uv=fuv.astype(np.int64), texture=_unit_rgb(t, f"{name}: texture"),
-                          source=self.source)
+                          source=source)
 
     def subset(self, used: np.ndarray, kept_faces: np.ndarray) -> "ScanColors":
         """The colours of a scan reduced to vertices ``used`` (old ids, in new order) and faces ``kept_faces``."""
@@ -136,6 +144,17 @@ def _unit_rgb(c: np.ndarray, what: str) -> np.ndarray:
     if c.size and (c.min() < 0.0 or c.max() > 1.0):
         raise InputError(f"{what} must be in [0, 1] (or uint8), got [{c.min():.3g}, {c.max():.3g}]")
     return c
+
+
+def _shrink_texture(t: np.ndarray, max_side: int) -> np.ndarray:
+    """A texture (H, W, C) reduced by the smallest whole factor k that brings both sides to at
+    most ``max_side``: each output pixel is the mean of a k x k block (the last row and column of
+    blocks padded with the edge pixels, so uv move by less than one source pixel)."""
+    h, w, c = t.shape
+    k = -(-max(h, w) // max_side)
+    H, W = -(-h // k) * k, -(-w // k) * k
+    t = np.pad(t, ((0, H - h), (0, W - w), (0, 0)), mode="edge")
+    return t.reshape(H // k, k, W // k, k, c).mean(axis=(1, 3), dtype=np.float32)
 
 
 def _components(F: np.ndarray, n: int) -> np.ndarray:
