@@ -160,6 +160,19 @@ def test_writes_are_atomic(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mesh.ply"]
 
 
+@pytest.mark.skipif(os.name != "posix", reason="POSIX permissions")
+def test_written_files_get_the_usual_permissions(tmp_path):
+    """Not the private mode of the temporary file they are renamed from (0600 from mkstemp)."""
+    mask = os.umask(0o027)
+    try:
+        path = save_mesh(tmp_path / "mesh.obj", *icosphere(0))
+        assert path.stat().st_mode & 0o777 == 0o640
+        (tmp_path / "plain").write_bytes(b"x")  # what open() gives, for comparison
+        assert path.stat().st_mode & 0o777 == (tmp_path / "plain").stat().st_mode & 0o777
+    finally:
+        os.umask(mask)
+
+
 def test_registries_cover_the_documented_formats():
     assert {".obj", ".ply", ".stl", ".glb", ".gltf"} <= set(LOADERS)
     assert {".obj", ".ply", ".stl", ".glb"} <= set(SAVERS)

@@ -147,12 +147,32 @@ def _fan(polygons: list[list[int]]) -> list[tuple[int, int, int]]:
     return [(p[0], p[k], p[k + 1]) for p in polygons for k in range(1, len(p) - 1)]
 
 
+def _umask() -> int:
+    """The process's umask: read from /proc where there is one (setting it to read it, the only
+    portable way, would race with other threads' file creation), else set and restored."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write_bytes(path, data: bytes | Callable[[object], None]) -> Path:
-    """Write ``data`` (bytes, or a function writing to a binary file object) to ``path`` atomically."""
+    """Write ``data`` (bytes, or a function writing to a binary file object) to ``path`` atomically.
+
+    The file gets the permissions a plain ``open(path, "wb")`` would give it (the temporary file
+    it is renamed from is private while it is written)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        if hasattr(os, "fchmod"):
+            os.fchmod(fd, 0o666 & ~_umask())  # what open() would give a new file
         with os.fdopen(fd, "wb") as fh:
             if callable(data):
                 data(fh)
