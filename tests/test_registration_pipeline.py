@@ -52,6 +52,32 @@ def test_several_components_keep_the_largest_and_say_so():
     assert "kept the largest" in rep.notes[0]
 
 
+def test_seam_copies_are_welded_before_the_components_are_counted():
+    """A glTF (or any exporter splitting vertices along UV seams) writes each UV island with its
+    own copies of the seam vertices: those islands are one surface, not components to drop."""
+    V, F = _ico(r=0.1)
+    left = V[:, 0] < 0
+    island = left[F].all(1)  # faces wholly on the left: their vertices are copied
+    copy = np.full(len(V), -1)
+    ids = np.unique(F[island])
+    copy[ids] = len(V) + np.arange(len(ids))
+    V2 = np.vstack([V, V[ids]])
+    F2 = F.copy()
+    F2[island] = copy[F[island]]
+    F2 = np.vstack([F2, [[0, 0, 1]]])  # and one degenerate face
+    from sphear_core.registration.pipeline import _prepare_scan
+
+    V3, F3, rep, used, kept = _prepare_scan(V2, F2, "split.glb")
+    assert rep.components == 1 and len(V3) == len(V) and len(F3) == len(F)
+    assert kept.tolist() == [True] * len(F) + [False]
+    assert rep.boundary_edges == 0
+    np.testing.assert_array_equal(V2[used], V3)  # used: an original vertex at each kept position
+    assert any("merged" in n for n in rep.notes) and any("1 degenerate faces" in n for n in rep.notes)
+    # without the copies nothing is merged or said
+    _, _, rep = prepare_scan(V, F)
+    assert not rep.notes
+
+
 def test_non_manifold_is_recorded_not_fatal():
     V, F = _ico()
     V2 = np.vstack([V, [[0.0, 0.0, 0.2]]])

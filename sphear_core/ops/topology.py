@@ -20,8 +20,28 @@ def unique_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Undirected edges of ``faces (F, 3)``: ``(edges (E, 2) sorted pairs, counts (E,))``."""
     f = np.asarray(faces, dtype=np.int64)
     e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-    edges, counts = np.unique(e, axis=0, return_counts=True)
-    return edges, counts
+    n = int(f.max()) + 1 if f.size else 1
+    keys, counts = np.unique(e[:, 0] * n + e[:, 1], return_counts=True)  # 1-D: far faster than axis=0
+    return np.stack([keys // n, keys % n], axis=1), counts
+
+
+def component_labels(edges: np.ndarray, n: int) -> np.ndarray:
+    """Connected components of a graph on ``n`` nodes with ``edges`` (E, 2): per node, the
+    smallest node id of its component (NumPy only: hooking roots to the smaller root and pointer
+    jumping, a few rounds for a mesh)."""
+    parent = np.arange(int(n))
+    a, b = np.asarray(edges, np.int64).reshape(-1, 2).T
+    while True:
+        pa, pb = parent[a], parent[b]
+        cross = pa != pb
+        if not cross.any():
+            return parent
+        np.minimum.at(parent, np.maximum(pa[cross], pb[cross]), np.minimum(pa[cross], pb[cross]))
+        while True:  # every node straight to its root
+            pp = parent[parent]
+            if np.array_equal(pp, parent):
+                break
+            parent = pp
 
 
 def edge_face_counts(faces: np.ndarray) -> np.ndarray:
@@ -119,23 +139,12 @@ def manifold_report(faces: np.ndarray, n_vertices: int | None = None) -> Manifol
     f = np.asarray(faces, dtype=np.int64)
     edges, counts = unique_edges(f)
     directed = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    _, dcounts = np.unique(directed, axis=0, return_counts=True)
+    m = int(f.max()) + 1 if f.size else 1
+    _, dcounts = np.unique(directed[:, 0] * m + directed[:, 1], return_counts=True)
     nv = len(np.unique(f)) if n_vertices is None else n_vertices
-    # connected components over vertices referenced by faces (union-find on edges)
-    parent = np.arange(int(f.max()) + 1 if f.size else 0)
-
-    def find(x):
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return x
-
-    for a, b in edges:
-        ra, rb = find(a), find(b)
-        if ra != rb:
-            parent[max(ra, rb)] = min(ra, rb)
+    # connected components over the vertices faces reference
     used = np.unique(f)
-    comps = len({find(int(u)) for u in used})
+    comps = len(np.unique(component_labels(edges, m)[used]))
     return ManifoldReport(
         n_vertices=int(nv), n_faces=len(f), n_edges=len(edges),
         euler=int(nv - len(edges) + len(f)),

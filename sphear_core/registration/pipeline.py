@@ -167,7 +167,8 @@ def _components(F: np.ndarray, n: int) -> np.ndarray:
 
 
 def prepare_scan(vertices, faces, *, name: str = "scan") -> tuple[np.ndarray, np.ndarray, ScanReport]:
-    """Validate a scan and bring it to metres; keep its largest component.
+    """Validate a scan and bring it to metres; merge vertices at the same position; keep its
+    largest component.
 
     Raises MeshError for no faces, NaN/inf vertices or out-of-range indices, naming ``name``.
     """
@@ -191,19 +192,23 @@ def _prepare_scan(vertices, faces, name: str):
     if bad[np.unique(F)].any():
         raise MeshError(f"{name}: {int(bad[np.unique(F)].sum())} vertices used by faces are NaN or inf")
     notes = []
-    lab = _components(F, len(V))
+    F, kept, n_welded = _weld_coincident(V, F)
+    if n_welded:
+        notes.append(f"{n_welded} vertices at the same position as another merged (a UV or normal seam's copies)")
+        log.info("%s: %s", name, notes[-1])
+    if not kept.all():
+        notes.append(f"{int((~kept).sum())} degenerate faces (a vertex used twice) left out")
+    lab = _components(F[kept], len(V))
     n_comp = len(np.unique(lab))
-    kept = np.ones(len(F), bool)
     if n_comp > 1:
-        tri = V[F]
+        tri = V[F[kept]]
         area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
         comp_area = np.bincount(lab, weights=area)
         keep = int(np.argmax(comp_area))
-        kept = lab == keep
-        F = F[kept]
+        kept[kept] = lab == keep
         notes.append(f"{n_comp} connected components; kept the largest ({comp_area[keep] / comp_area.sum():.1%} of the area)")
         log.warning("%s: %s", name, notes[-1])
-    used, F = compact(F, len(V))
+    used, F = compact(F[kept], len(V))
     V = V[used]
     diag = float(np.linalg.norm(np.ptp(V, axis=0)))
     scale, unit = 1.0, "m"
@@ -227,6 +232,22 @@ def _prepare_scan(vertices, faces, name: str):
         notes.append(f"{len(F)} faces: training samples a fixed subset of {MAX_TRAIN_FACES} faces")
     return V, F, ScanReport(len(V), len(F), scale, unit, n_comp, len(F), rep.nonmanifold_edges,
                             rep.boundary_edges, sub, notes), used, kept
+
+
+def _weld_coincident(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """Faces with every vertex that shares its exact position with an earlier one replaced by that
+    one (exporters copy vertices along UV and normal seams, and glTF always does: unwelded, each
+    UV island would be a component of its own), a bool per face that is False where a face now
+    uses a vertex twice, and how many vertices were merged."""
+    ref = np.unique(F)
+    _, first, inv = np.unique(V[ref] + 0.0, axis=0, return_index=True, return_inverse=True)  # + 0.0: -0.0 is 0.0
+    n_welded = len(ref) - len(first)
+    if n_welded:
+        to = np.arange(len(V))
+        to[ref] = ref[first][inv.ravel()]
+        F = to[F]
+    kept = (F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 0] != F[:, 2])
+    return F, kept, n_welded
 
 
 def _train_faces(V, F, rng):

@@ -1,0 +1,53 @@
+"""Mesh topology helpers against independent references (scipy's graph components, row-wise unique)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sphear_core.ops.topology import component_labels, manifold_report, unique_edges
+
+
+def _random_graph(rng, n, m):
+    return rng.integers(0, n, (m, 2))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_component_labels_match_scipy(seed):
+    sparse = pytest.importorskip("scipy.sparse")
+    from scipy.sparse.csgraph import connected_components
+
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 400))
+    edges = _random_graph(rng, n, int(rng.integers(0, 2 * n)))
+    if seed == 0:  # a long path in shuffled order: the worst case for hooking by id
+        perm = rng.permutation(n)
+        edges = np.stack([perm[:-1], perm[1:]], 1)[rng.permutation(n - 1)]
+    lab = component_labels(edges, n)
+    g = sparse.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    k, ref = connected_components(g, directed=False)
+    # the same partition, each labelled by its smallest node
+    assert len(np.unique(lab)) == k
+    for c in range(k):
+        members = np.nonzero(ref == c)[0]
+        assert np.all(lab[members] == members.min())
+
+
+def test_unique_edges_and_manifold_counts_on_a_known_mesh():
+    import trimesh
+
+    s = trimesh.creation.icosphere(subdivisions=2)
+    F = np.asarray(s.faces)
+    edges, counts = unique_edges(F)
+    ref = np.unique(np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1), axis=0)
+    np.testing.assert_array_equal(edges, ref)
+    assert np.all(counts == 2)
+    rep = manifold_report(F)
+    assert (rep.euler, rep.components, rep.boundary_edges, rep.nonmanifold_edges, rep.inconsistent_edges) == (2, 1, 0, 0, 0)
+    # two spheres, one with a face flipped and one face removed
+    G = np.vstack([F, F + len(s.vertices)])
+    G[0] = G[0, ::-1]
+    G = G[:-1]
+    rep = manifold_report(G)
+    assert rep.components == 2 and rep.boundary_edges == 3 and rep.inconsistent_edges == 3
+    assert rep.n_vertices == 2 * len(s.vertices)
