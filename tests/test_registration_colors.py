@@ -249,6 +249,54 @@ def test_a_glbs_embedded_texture_reaches_the_renders(template, tmp_path, monkeyp
     assert scan_colors(m, tmp_path / "noview.gltf") is None
 
 
+def test_a_scan_with_several_textures_is_shown_without_them(tmp_path, caplog):
+    """Faces that sample different textures cannot be shown with one; the texture is left out
+    and why is said, and one texture shared by several materials is still read."""
+    import base64
+    import json
+
+    import trimesh
+
+    from sphear_core.io.gltf import save_glb
+    from sphear_core.io.mesh import load_mesh
+    from sphear_core.io.png import encode_png, write_png
+
+    s = trimesh.creation.icosphere(subdivisions=1, radius=0.1)
+    V, F = np.asarray(s.vertices), np.asarray(s.faces)
+    path = _textured_obj(tmp_path, V, F)  # one material, skin.png
+    text = path.read_text().splitlines()
+    first_face = next(i for i, line in enumerate(text) if line.startswith("f "))
+    text.insert(first_face + 10, "usemtl other")  # the last faces use a second material
+    path.write_text("\n".join(text) + "\n")
+    write_png(tmp_path / "skin.png", np.zeros((4, 4, 3), np.uint8))
+    write_png(tmp_path / "skin2.png", np.zeros((4, 4, 3), np.uint8))
+    (tmp_path / "head.mtl").write_text("newmtl skin\nmap_Kd skin.png\nnewmtl other\nmap_Kd skin2.png\n")
+    with caplog.at_level("WARNING"):
+        m = load_mesh(path)
+    assert m.texture_path is None and "2 textures (skin.png, skin2.png)" in m.texture_note
+    assert "texture left out" in caplog.text
+    c = scan_colors(m, path)
+    assert c.kind == "none" and c.source == f"none: {m.texture_note}"
+    (tmp_path / "head.mtl").write_text("newmtl skin\nmap_Kd skin.png\nnewmtl other\nmap_Kd skin.png\n")
+    m = load_mesh(path)
+    assert m.texture_path.name == "skin.png" and m.texture_note is None
+    # glTF: two primitives, each with its own image
+    save_glb(tmp_path / "one.glb", V, F, uv=np.random.default_rng(0).random((len(V), 2)),
+             base_color_png=encode_png(np.zeros((4, 4, 3), np.uint8)))
+    doc = _glb_to_gltf((tmp_path / "one.glb").read_bytes())
+    doc["images"].append({"uri": "data:image/png;base64," + base64.b64encode(encode_png(np.ones((2, 2, 3), np.uint8))).decode(),
+                          "name": "second"})
+    doc["textures"].append({"source": 1})
+    doc["materials"].append({"pbrMetallicRoughness": {"baseColorTexture": {"index": 1}}})
+    prim = dict(doc["meshes"][0]["primitives"][0], material=1)
+    doc["meshes"][0]["primitives"].append(prim)
+    (tmp_path / "two.gltf").write_text(json.dumps(doc))
+    m = load_mesh(tmp_path / "two.gltf")
+    assert m.texture_bytes is None and m.texture_path is None and "2 textures" in m.texture_note
+    assert len(m.faces) == 2 * len(F)  # the geometry is all there
+    assert scan_colors(m, tmp_path / "two.gltf").kind == "none"
+
+
 def test_register_file_shows_a_files_colours_only_when_asked(template, tmp_path, monkeypatch):
     from sphear_core.io.mesh import save_mesh
     from sphear_core.registration.pipeline import register_file

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from sphear_core.errors import MeshError
-from sphear_core.io.mesh import MeshData, atomic_write_bytes, check_mesh_arrays
+from sphear_core.io.mesh import MeshData, atomic_write_bytes, check_mesh_arrays, several_textures_note
 
 __all__ = ["load_gltf", "save_glb", "GltfBuilder", "GltfReader", "GltfSkin", "vertex_normals",
            "split_uv_seams"]
@@ -291,7 +291,7 @@ def load_gltf(path) -> MeshData:
     path = Path(path)
     reader = GltfReader(path)
     verts, faces, uvs, normals, colors = [], [], [], [], []
-    texture = texture_bytes = None
+    images: dict[int, object] = {}  # base-colour image index -> a material showing it
     base = 0
     for mesh_index, world in reader.scene_meshes():
         mesh = reader._item("meshes", mesh_index)
@@ -334,9 +334,9 @@ def load_gltf(path) -> MeshData:
                 colors.append(c if c.shape[1] == 4 else np.hstack([c, np.ones((n, 1))]))
             else:
                 colors.append(None)
-            if texture is None and texture_bytes is None:
-                texture = reader.texture_path(prim.get("material"))
-                texture_bytes = _embedded_texture(reader, prim.get("material"), where)
+            image = reader._base_color_image(prim.get("material"))[0]
+            if image is not None:
+                images.setdefault(image, prim.get("material"))
     if not faces or base == 0:
         raise _fail(path, "mesh has no faces (no triangle primitives in the scene)")
     vertices = np.concatenate(verts)
@@ -352,8 +352,17 @@ def load_gltf(path) -> MeshData:
         col = np.concatenate([c if c is not None else np.ones((len(v), 4)) for c, v in zip(colors, verts, strict=True)])
         if all(c is None or np.all(c[:, 3] == 1.0) for c in colors):
             col = col[:, :3]
+    texture = texture_bytes = note = None
+    if len(images) == 1:
+        (material,) = images.values()
+        texture = reader.texture_path(material)
+        texture_bytes = _embedded_texture(reader, material, f"materials[{material}]")
+    elif images:
+        names = [reader._item("images", i).get("name") or reader._item("images", i).get("uri", f"images[{i}]")
+                 for i in sorted(images)]
+        note = several_textures_note(path, [n if not n.startswith("data:") else "a data URI" for n in names])
     return check_mesh_arrays(path, vertices, all_faces, uv=uv, face_uv=face_uv, normals=nrm,
-                             vertex_colors=col, texture_path=texture, texture_bytes=texture_bytes)
+                             vertex_colors=col, texture_path=texture, texture_bytes=texture_bytes, texture_note=note)
 
 
 def _embedded_texture(reader: GltfReader, material_index, where: str) -> bytes | None:

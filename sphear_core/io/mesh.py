@@ -47,6 +47,7 @@ class MeshData:
     texture_path: the base-colour image the file refers to (not checked to exist), or None.
     texture_bytes: the encoded base-colour image (PNG, JPEG, ...) the file embeds (a GLB's buffer
         view, a data URI), or None.
+    texture_note: why a texture the file has is not given (its faces use several), or None.
     """
 
     vertices: np.ndarray
@@ -57,6 +58,7 @@ class MeshData:
     vertex_colors: np.ndarray | None = None
     texture_path: Path | None = None
     texture_bytes: bytes | None = None
+    texture_note: str | None = None
 
 
 # --------------------------------------------------------------------------------------------
@@ -68,7 +70,7 @@ def _fail(path, msg: str) -> MeshError:
 
 
 def check_mesh_arrays(path, vertices, faces, *, uv=None, face_uv=None, normals=None,
-                      vertex_colors=None, texture_path=None, texture_bytes=None) -> MeshData:
+                      vertex_colors=None, texture_path=None, texture_bytes=None, texture_note=None) -> MeshData:
     """Validate and convert raw arrays into a MeshData; every error names ``path``.
 
     Used by the readers (on what they parsed) and the writers (on what they are given).
@@ -122,7 +124,15 @@ def check_mesh_arrays(path, vertices, faces, *, uv=None, face_uv=None, normals=N
         if not np.isfinite(c).all():
             raise _fail(path, "vertex_colors contain NaN or inf")
     tex = None if texture_path is None else Path(texture_path)
-    return MeshData(v, f, t, ft, n, c, tex, None if texture_bytes is None else bytes(texture_bytes))
+    return MeshData(v, f, t, ft, n, c, tex, None if texture_bytes is None else bytes(texture_bytes), texture_note)
+
+
+def several_textures_note(path, names: list[str]) -> str:
+    """The note (also logged) for a mesh whose faces use several base-colour textures."""
+    note = (f"its faces use {len(names)} textures ({', '.join(names[:3])}{', ...' if len(names) > 3 else ''}); "
+            "only one texture per scan is read")
+    log.warning("%s: texture left out: %s", path, note)
+    return note
 
 
 def _indices(path, x, name: str, upper: int) -> np.ndarray:
@@ -262,7 +272,8 @@ def _load_obj(path: Path) -> MeshData:
     any_n = all_n = False
     first = True
     mtllibs: list[Path] = []
-    used_material = None
+    material = None  # the usemtl in force
+    face_materials: set = set()
     for lineno, line in enumerate(text.splitlines(), 1):
         parts = line.split("#", 1)[0].split()
         if not parts:
@@ -296,12 +307,13 @@ def _load_obj(path: Path) -> MeshData:
                 polys_v.append(pv)
                 polys_t.append(pt)
                 polys_n.append(pn)
+                face_materials.add(material)
             elif key == "mtllib":
                 rest = line.split("#", 1)[0].strip()[len("mtllib"):].strip()
                 whole = path.parent / rest
                 mtllibs.extend([whole] if whole.is_file() else [path.parent / p for p in parts[1:]])
-            elif key == "usemtl" and used_material is None:
-                used_material = " ".join(parts[1:])
+            elif key == "usemtl":
+                material = " ".join(parts[1:])
         except MeshError:
             raise
         except (ValueError, IndexError):
@@ -335,17 +347,19 @@ def _load_obj(path: Path) -> MeshData:
     elif any_n:
         log.warning("%s: only some faces have normals; ignoring vn", path)
 
-    texture = None
+    maps: dict[str, Path] = {}
     for lib in mtllibs:
-        maps = _read_mtl(lib)
-        if used_material is not None and used_material in maps:
-            texture = maps[used_material]
-            break
-        if used_material is None and maps:
-            texture = next(iter(maps.values()))
-            break
+        for name, tex in _read_mtl(lib).items():
+            maps.setdefault(name, tex)  # the first library to define a material wins
+    named = face_materials - {None}
+    if named:
+        found = sorted({maps[m] for m in named if m in maps})
+    else:
+        found = list(maps.values())[:1]  # no usemtl: the library's first texture
+    texture = found[0] if len(found) == 1 else None
+    note = several_textures_note(path, [p.name for p in found]) if len(found) > 1 else None
     return check_mesh_arrays(path, vertices, faces, uv=uv, face_uv=face_uv, normals=vn,
-                             vertex_colors=colors, texture_path=texture)
+                             vertex_colors=colors, texture_path=texture, texture_note=note)
 
 
 def _corner_normals_to_vertices(num_vertices: int, faces, face_n, normals, path) -> np.ndarray | None:

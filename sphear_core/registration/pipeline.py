@@ -600,6 +600,8 @@ def scan_colors(mesh, path) -> ScanColors | None:
 
     if mesh.vertex_colors is not None:
         return ScanColors(vertex_colors=mesh.vertex_colors, source=f"vertex colours of {Path(path).name}")
+    if mesh.texture_note is not None and mesh.texture_path is None and mesh.texture_bytes is None:
+        return ScanColors(source=f"none: {mesh.texture_note}")
     if mesh.uv is None or (mesh.texture_path is None and mesh.texture_bytes is None):
         return None
     what = f"texture embedded in {Path(path).name}"
