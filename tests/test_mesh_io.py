@@ -504,3 +504,83 @@ def test_gltf_sparse_accessor_external_buffer_and_mirrored_node(tmp_path):
     (tmp_path / "data.bin").write_bytes(glb[20 + jlen + 8:][:10])
     with pytest.raises(MeshError, match=r"ext\.gltf.*truncated"):
         load_mesh(tmp_path / "ext.gltf")
+
+
+# --------------------------------------------------------------------------------------------
+# the OBJ reader's bulk path (whole-file NumPy) against its line-by-line path
+
+
+def _obj_cases(rng):
+    v, f = icosphere(1)
+    n = len(v)
+    uv = rng.random((n, 2))
+    nrm = v / np.linalg.norm(v, axis=1, keepdims=True)
+    col = rng.random((n, 3))
+
+    def lines(prefix, rows):
+        return [prefix + " " + " ".join(f"{x:.6g}" for x in r) for r in rows]
+
+    def faces(fmt):
+        return ["f " + " ".join(fmt.format(i=i + 1) for i in tri) for tri in f]
+
+    bulk = {  # read by the bulk path
+        "plain": lines("v", v) + faces("{i}"),
+        "uv": lines("v", v) + lines("vt", uv) + faces("{i}/{i}"),
+        "uv_normals": lines("v", v) + lines("vt", uv) + lines("vn", nrm) + faces("{i}/{i}/{i}"),
+        "normals_only": lines("v", v) + lines("vn", nrm) + faces("{i}//{i}"),
+        "colours": lines("v", np.hstack([v, col])) + faces("{i}"),
+        "w": lines("v", np.hstack([v, np.ones((n, 1))])) + faces("{i}"),
+        "vt3_comments_crlf_indent": ["# a scan", "o head", "g skin", "s 1"] + ["  " + x for x in lines("v", v)]
+        + lines("vt", np.hstack([uv, np.zeros((n, 1))])) + [x + "  # c" for x in faces("{i}/{i}")],
+        "one_material": ["mtllib m.mtl", "usemtl skin"] + lines("v", v) + lines("vt", uv) + faces("{i}/{i}"),
+    }
+    lines_only = {  # the bulk path declines: the line parser reads them
+        "relative": lines("v", v) + ["f " + " ".join(str(i - n) for i in tri) for tri in f],
+        "quads": lines("v", v) + ["f 1 2 3 4"] + faces("{i}"),
+        "mixed_width": lines("v", v[:5]) + lines("v", np.hstack([v[5:], np.ones((n - 5, 1))])) + faces("{i}"),
+        "mixed_corners": lines("v", v) + lines("vt", uv) + faces("{i}/{i}")[:-1] + ["f 1 2 3"],
+        "two_materials": ["usemtl a"] + lines("v", v) + faces("{i}")[:5] + ["usemtl b"] + faces("{i}")[5:],
+        "continuation": lines("v", v)[:-1] + ["v 1 \\", " 2 3"] + faces("{i}"),
+    }
+    return bulk, lines_only
+
+
+def test_obj_bulk_path_reads_what_the_line_parser_reads(tmp_path):
+    from sphear_core.io import mesh as m
+
+    bulk, lines_only = _obj_cases(np.random.default_rng(0))
+    (tmp_path / "m.mtl").write_text("newmtl skin\nmap_Kd skin.png\n")
+    for name, body in {**bulk, **lines_only}.items():
+        sep = "\r\n" if "crlf" in name else "\n"
+        path = tmp_path / f"{name}.obj"
+        path.write_text(sep.join(body) + sep, newline="")
+        data = path.read_bytes()
+        fast = m._parse_obj_bulk(path, data)
+        assert (fast is not None) == (name in bulk), name
+        ref = m._obj_mesh(path, m._parse_obj_lines(path, data))
+        got = load_mesh(path)
+        for field in ("vertices", "faces", "uv", "face_uv", "normals", "vertex_colors"):
+            a, b = getattr(got, field), getattr(ref, field)
+            assert (a is None) == (b is None), (name, field)
+            if a is not None:
+                np.testing.assert_array_equal(a, b, err_msg=f"{name}: {field}")
+        assert got.texture_path == ref.texture_path, name
+    assert load_mesh(tmp_path / "one_material.obj").texture_path.name == "skin.png"
+
+
+def test_obj_bulk_path_leaves_bad_files_to_the_line_parser(tmp_path):
+    """Its errors name the line: the bulk path must not read a file the line parser refuses."""
+    v, f = icosphere(0)
+    good = [f"v {x} {y} {z}" for x, y, z in v] + [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in f]
+    cases = {
+        "bad number": (good[:2] + ["v 1 2 x"] + good[3:], "line 3: cannot parse"),
+        "zero index": (good + ["f 0 1 2"], "OBJ indices start at 1"),
+        "bad index": (good + ["f 1 2 a"], "bad index 'a'"),
+        "out of range": (good + [f"f 1 2 {len(v) + 5}"], "out of range"),
+        "two-corner face": (good + ["f 1 2"], "a face needs at least 3 vertices"),
+    }
+    for body, message in cases.values():
+        path = tmp_path / "bad.obj"
+        path.write_text("\n".join(body) + "\n")
+        with pytest.raises(MeshError, match=message):
+            load_mesh(path)

@@ -19,8 +19,10 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 import struct
 import tempfile
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -260,8 +262,100 @@ def _read_mtl(path: Path) -> dict[str, Path]:
     return out
 
 
+@dataclass
+class _ObjTables:
+    """What an OBJ parser read: vertex rows, uv, normals and triangles (faces fanned), each face's
+    corner indices into them (0-based), the material libraries and the materials faces used."""
+
+    verts: np.ndarray  # (V, 3|4|6|7)
+    uvs: np.ndarray  # (Vt, 2)
+    normals: np.ndarray  # (Vn, 3)
+    faces: np.ndarray  # (F, 3)
+    faces_t: np.ndarray | None  # (F, 3) when every face has vt
+    faces_n: np.ndarray | None
+    any_t: bool
+    any_n: bool
+    mtllibs: list
+    face_materials: set
+
+
 def _load_obj(path: Path) -> MeshData:
-    text = path.read_bytes().decode("utf-8", errors="replace").replace("\\\r\n", " ").replace("\\\n", " ")
+    data = path.read_bytes()
+    tables = _parse_obj_bulk(path, data)
+    if tables is None:  # anything unusual: the line-by-line parser, which also names bad lines
+        tables = _parse_obj_lines(path, data)
+    return _obj_mesh(path, tables)
+
+
+_OBJ_LINE = re.compile(rb"^[ \t]*(v|vt|vn|f|usemtl|mtllib)[ \t]+([^\r\n#]*)", re.M)  # (key, rest) per line
+
+
+def _parse_obj_bulk(path: Path, data: bytes) -> _ObjTables | None:
+    """The common OBJ, parsed with whole-file regular expressions and NumPy: every 'v' line of
+    one width, 'vt' of 2 or 3 numbers, 'vn' of 3, triangles only, every corner in one format
+    with positive indices, at most one material name. None when the file is anything else."""
+    if b"\\\n" in data or b"\\\r\n" in data or b"\0" in data:  # line continuations
+        return None
+    found_lines = _OBJ_LINE.findall(data)
+
+    def of(key: bytes) -> list[bytes]:
+        return [rest for k, rest in found_lines if k == key]
+
+    def rows(key: bytes, widths: tuple[int, ...]) -> np.ndarray | None:
+        lines = of(key)
+        if not lines:
+            return np.zeros((0, widths[0]))
+        found = {len(line.split()) for line in lines}
+        if len(found) != 1 or not found <= set(widths):
+            return None
+        (w,) = found
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)  # text mode is not deprecated, partial reads are
+            arr = np.fromstring(b" ".join(lines), sep=" ")
+        return arr.reshape(len(lines), w) if arr.size == len(lines) * w else None
+
+    verts, uvs, normals = rows(b"v", (3, 4, 6, 7)), rows(b"vt", (2, 3)), rows(b"vn", (3,))
+    if verts is None or uvs is None or normals is None:
+        return None
+    faces = of(b"f")
+    if not faces:
+        return None
+    corner = faces[0].split()[0]
+    slashes, double = corner.count(b"/"), b"//" in corner
+    if slashes > 2 or any(line.count(b"/") != 3 * slashes or len(line.split()) != 3 for line in faces):
+        return None
+    if double and sum(line.count(b"//") for line in faces) != 3 * len(faces):
+        return None
+    fields = 1 + slashes - int(double)
+    blob = b" ".join(faces).replace(b"/", b" ")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        idx = np.fromstring(blob, sep=" ", dtype=np.int64)
+    if idx.size != 3 * fields * len(faces) or (idx.size and idx.min() < 1):
+        return None  # a bad token, or relative / zero indices
+    idx = idx.reshape(len(faces), 3, fields) - 1
+    t = idx[:, :, 1] if slashes >= 1 and not double else None
+    n = idx[:, :, fields - 1] if slashes == 2 else None
+    materials = {b" ".join(m.split()) for m in of(b"usemtl")}
+    if len(materials) > 1:
+        return None
+    libs = [m.decode("utf-8", "replace").strip() for m in of(b"mtllib")]
+    return _ObjTables(verts, uvs[:, :2], normals, idx[:, :, 0], t, n, t is not None, n is not None,
+                      [lib for rest in libs for lib in _mtllib_paths(path, rest)],
+                      {m.decode("utf-8", "replace") for m in materials} or {None})
+
+
+def _mtllib_paths(path: Path, rest: str) -> list[Path]:
+    """The libraries an 'mtllib' line names: its whole rest when that is a file (names with
+    spaces), else each of its words."""
+    whole = path.parent / rest
+    return [whole] if whole.is_file() else [path.parent / p for p in rest.split()]
+
+
+def _parse_obj_lines(path: Path, data: bytes) -> _ObjTables:
+    """Any OBJ, line by line: polygons (fanned), relative indices, mixed corner formats, several
+    materials; errors name the line."""
+    text = data.decode("utf-8", errors="replace").replace("\\\r\n", " ").replace("\\\n", " ")
     verts: list[list[float]] = []
     uvs: list[list[float]] = []
     normals: list[list[float]] = []
@@ -309,9 +403,7 @@ def _load_obj(path: Path) -> MeshData:
                 polys_n.append(pn)
                 face_materials.add(material)
             elif key == "mtllib":
-                rest = line.split("#", 1)[0].strip()[len("mtllib"):].strip()
-                whole = path.parent / rest
-                mtllibs.extend([whole] if whole.is_file() else [path.parent / p for p in parts[1:]])
+                mtllibs.extend(_mtllib_paths(path, line.split("#", 1)[0].strip()[len("mtllib"):].strip()))
             elif key == "usemtl":
                 material = " ".join(parts[1:])
         except MeshError:
@@ -324,41 +416,44 @@ def _load_obj(path: Path) -> MeshData:
     widths = {len(v) for v in verts}
     if widths - {3, 4, 6, 7}:
         raise _fail(path, f"'v' lines must have 3, 4 (x y z w) or 6/7 (x y z r g b [a]) numbers, got {sorted(widths)}")
-    colors = None
-    if widths <= {6, 7} and len(widths) == 1:
-        arr = np.asarray(verts, dtype=np.float64)
-        colors = arr[:, 3:]
-        vertices = arr[:, :3]
-    else:
-        vertices = np.asarray([v[:3] for v in verts], dtype=np.float64).reshape(-1, 3)
+    if len(widths) > 1:  # mixed: positions only
+        verts = [v[:3] for v in verts]
 
-    faces = np.asarray(_fan(polys_v), dtype=np.int64).reshape(-1, 3)
+    def fan(polys):
+        return np.asarray(_fan(polys), dtype=np.int64).reshape(-1, 3)
+
+    return _ObjTables(np.asarray(verts, np.float64).reshape(len(verts), -1 if verts else 3),
+                      np.asarray(uvs, np.float64).reshape(-1, 2), np.asarray(normals, np.float64).reshape(-1, 3),
+                      fan(polys_v), fan(polys_t) if all_t else None, fan(polys_n) if all_n else None,
+                      any_t, any_n, mtllibs, face_materials)
+
+
+def _obj_mesh(path: Path, t: _ObjTables) -> MeshData:
+    colors = t.verts[:, 3:] if t.verts.shape[1] in (6, 7) else None
+    vertices = t.verts[:, :3]
     uv = face_uv = None
-    if all_t:
-        uv = np.asarray(uvs, dtype=np.float64).reshape(-1, 2)
-        face_uv = np.asarray(_fan(polys_t), dtype=np.int64).reshape(-1, 3)
-    elif any_t:
+    if t.faces_t is not None:
+        uv, face_uv = t.uvs, t.faces_t
+    elif t.any_t:
         log.warning("%s: only some faces have texture coordinates; ignoring uv", path)
     vn = None
-    if all_n and normals:
-        vn = _corner_normals_to_vertices(
-            vertices.shape[0], faces, np.asarray(_fan(polys_n), dtype=np.int64).reshape(-1, 3),
-            np.asarray(normals, dtype=np.float64).reshape(-1, 3), path)
-    elif any_n:
+    if t.faces_n is not None and len(t.normals):
+        vn = _corner_normals_to_vertices(vertices.shape[0], t.faces, t.faces_n, t.normals, path)
+    elif t.any_n:
         log.warning("%s: only some faces have normals; ignoring vn", path)
 
     maps: dict[str, Path] = {}
-    for lib in mtllibs:
+    for lib in t.mtllibs:
         for name, tex in _read_mtl(lib).items():
             maps.setdefault(name, tex)  # the first library to define a material wins
-    named = face_materials - {None}
+    named = t.face_materials - {None}
     if named:
         found = sorted({maps[m] for m in named if m in maps})
     else:
         found = list(maps.values())[:1]  # no usemtl: the library's first texture
     texture = found[0] if len(found) == 1 else None
     note = several_textures_note(path, [p.name for p in found]) if len(found) > 1 else None
-    return check_mesh_arrays(path, vertices, faces, uv=uv, face_uv=face_uv, normals=vn,
+    return check_mesh_arrays(path, vertices, t.faces, uv=uv, face_uv=face_uv, normals=vn,
                              vertex_colors=colors, texture_path=texture, texture_note=note)
 
 
