@@ -295,6 +295,15 @@ def test_a_scan_with_several_textures_is_shown_without_them(tmp_path, caplog):
     assert m.texture_bytes is None and m.texture_path is None and "2 textures" in m.texture_note
     assert len(m.faces) == 2 * len(F)  # the geometry is all there
     assert scan_colors(m, tmp_path / "two.gltf").kind == "none"
+    # a texture placed by KHR_texture_transform or a second uv set: left out rather than misplaced
+    for info, what in (({"index": 0, "extensions": {"KHR_texture_transform": {"scale": [2, 2]}}}, "KHR_texture_transform"),
+                       ({"index": 0, "texCoord": 1}, "texCoord 1")):
+        doc = _glb_to_gltf((tmp_path / "one.glb").read_bytes())
+        doc["materials"][0]["pbrMetallicRoughness"]["baseColorTexture"] = info
+        (tmp_path / "moved.gltf").write_text(json.dumps(doc))
+        m = load_mesh(tmp_path / "moved.gltf")
+        assert m.texture_bytes is None and what in m.texture_note
+        assert scan_colors(m, tmp_path / "moved.gltf").source == f"none: {m.texture_note}"
 
 
 def test_register_file_shows_a_files_colours_only_when_asked(template, tmp_path, monkeypatch):

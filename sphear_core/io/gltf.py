@@ -353,7 +353,11 @@ def load_gltf(path) -> MeshData:
         if all(c is None or np.all(c[:, 3] == 1.0) for c in colors):
             col = col[:, :3]
     texture = texture_bytes = note = None
-    if len(images) == 1:
+    unapplied = sorted({what for m in images.values() for what in _unapplied_uv_mapping(reader, m)})
+    if unapplied:
+        note = f"its base-colour texture uses {' and '.join(unapplied)}, which this reader does not apply to the uv"
+        log.warning("%s: texture left out: %s", path, note)
+    elif len(images) == 1:
         (material,) = images.values()
         texture = reader.texture_path(material)
         texture_bytes = _embedded_texture(reader, material, f"materials[{material}]")
@@ -363,6 +367,13 @@ def load_gltf(path) -> MeshData:
         note = several_textures_note(path, [n if not n.startswith("data:") else "a data URI" for n in names])
     return check_mesh_arrays(path, vertices, all_faces, uv=uv, face_uv=face_uv, normals=nrm,
                              vertex_colors=col, texture_path=texture, texture_bytes=texture_bytes, texture_note=note)
+
+
+def _unapplied_uv_mapping(reader: GltfReader, material_index) -> list[str]:
+    """What a material's base-colour texture does to its uv that the reader would not apply."""
+    tex = reader._item("materials", material_index).get("pbrMetallicRoughness", {}).get("baseColorTexture", {})
+    out = [f"texCoord {tex['texCoord']}"] if tex.get("texCoord", 0) != 0 else []
+    return out + [e for e in tex.get("extensions", {}) if e == "KHR_texture_transform"]
 
 
 def _embedded_texture(reader: GltfReader, material_index, where: str) -> bytes | None:
