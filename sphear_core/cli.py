@@ -148,7 +148,8 @@ def cmd_register(args) -> int:
         bar.set_postfix({k: f"{v:.3g}" for k, v in list(losses.items())[:3]})
         bar.refresh()
 
-    reg = register_file(scan, args.out, progress_callback=progress, **kw)
+    reg = register_file(scan, args.out, progress_callback=progress,
+                        stage_callback=lambda text: bar.set_description_str(f"register {scan.name}: {text}"), **kw)
     bar.close()
     m = reg.metrics
     print(f"wrote {args.out}: template->scan {m['template_to_scan_mm']['mean']:.3f} mm, "

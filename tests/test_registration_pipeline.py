@@ -417,8 +417,13 @@ def test_register_trains_with_its_documented_defaults_and_takes_overrides(templa
     F = template.faces[template.skin_faces]
     P = template.landmark_points(template.vertices, "478").astype(np.float64)
     kw = dict(template=template, landmarks=P, prior=None, project="none", refine_iterations=0)
-    cfg = register(V, F, steps=12, **kw).embedding.info["config"]
+    stages = []
+    reg = register(V, F, steps=12, stage_callback=stages.append, **kw)
+    cfg = reg.embedding.info["config"]
     assert (cfg["w_def"], cfg["adaptive_sampling"], cfg["lr_warmup"]) == (W_DEF, ADAPTIVE_SAMPLING, 3)
+    # each stage is told as it starts, and timed (given landmarks, no ICP, no projection)
+    assert stages == ["checking the scan", "training", "metrics"]
+    assert list(reg.metrics["stage_seconds"]) == stages and reg.metrics["stage_seconds"]["training"] > 0
     assert 0 < ADAPTIVE_SAMPLING < 1 and LR_WARMUP_MAX == 500
     cfg = register(V, F, steps=12, w_def=0.0, adaptive_sampling=0.0, lr_warmup=0, **kw).embedding.info["config"]
     assert (cfg["w_def"], cfg["adaptive_sampling"], cfg["lr_warmup"]) == (0.0, 0.0, 0)
@@ -444,7 +449,9 @@ def test_register_cli_paper_mode_and_training_overrides(tmp_path, template):
                         "--refine-iterations", "0"]) == 0
     cfg = PairEmbedding.load(tmp_path / "opts" / "embedding.npz").info["config"]
     assert (cfg["adaptive_sampling"], cfg["lr_warmup"]) == (0.5, 3) and cfg["w_def"] > 0
-    assert json.loads((tmp_path / "opts" / "metrics.json").read_text())["warm_start"]
+    m = json.loads((tmp_path / "opts" / "metrics.json").read_text())
+    assert m["warm_start"] and list(m["stage_seconds"]) == ["checking the scan", "training",
+                                                            "projection onto the scan", "metrics"]
 
 
 def test_register_cli_defaults_are_register_defaults():

@@ -414,7 +414,7 @@ def project_registration(template, vertices, scan_V, scan_F, **options):
 def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10000, seed: int = 0,
              device="cpu", refine_landmarks="snap", template_landmarks="auto", prior="default",
              project="scan", refine_iterations: int = REFINE_ITERATIONS, progress_callback=None, name: str = "scan",
-             colors: ScanColors | None = None, **train_options) -> Registration:
+             colors: ScanColors | None = None, stage_callback=None, **train_options) -> Registration:
     """Register the template's skin to a scan.
 
     ``landmarks``: "auto" or a (478, 3) array in the scan's units (NaN = missing).
@@ -437,6 +437,9 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
     clean ICT targets this lowers the face correspondence error from ~3.4 to ~2.6 mm and
     scan-to-template from ~0.5 to ~0.1 mm. ``refine_iterations=0, project="none"`` gives the
     paper's ``R = g(f(V_t, c_t), c_s)`` unchanged.
+    ``progress_callback(step, steps, losses)`` follows the training; ``stage_callback(text)`` is
+    told each stage as it starts ("checking the scan", "landmarks: ...", "training", "non-rigid
+    ICP", "projection onto the scan", "metrics"), and ``metrics["stage_seconds"]`` records them.
     ``train_options`` are :class:`.train.TrainConfig` fields. Where not given, register() departs
     from the paper's training in three (see the constants above): ``w_def`` (``W_DEF``),
     error-driven sampling (``adaptive_sampling=ADAPTIVE_SAMPLING``) and a learning-rate warm-up
@@ -462,6 +465,8 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
     if template_landmarks not in TEMPLATE_LANDMARKS:
         raise InputError(f"template_landmarks must be one of {TEMPLATE_LANDMARKS}, got {template_landmarks!r}")
     _check_refine_iterations(refine_iterations)  # before the training, not after it
+    stages = _Stages(stage_callback)
+    stages.start("checking the scan")
     tpl = template or default_template()
     V, F, rep, used, kept = _prepare_scan(scan_V, scan_F, name)
     if colors is not None:  # against the scan as given, then cut as the scan was
@@ -469,6 +474,7 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
     if isinstance(landmarks, str):
         if landmarks != "auto":
             raise InputError(f"landmarks must be 'auto' or an array (478, 3), got {landmarks!r}")
+        stages.start("landmarks: 16 views, FaceMesh, triangulation")
         P, lm_info = scan_landmarks_auto(V, F, refine=refine_landmarks, seed=seed, device=device,
                                          colors=colors)
         if colors is not None:
@@ -509,6 +515,7 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
         cfg = replace(cfg, adaptive_sampling=ADAPTIVE_SAMPLING)
     if "lr_warmup" not in train_options:
         cfg = replace(cfg, lr_warmup=min(LR_WARMUP_MAX, int(steps) // 4))
+    stages.start("training")
     trainer = PairTrainer(Vt, Ft, sim.apply(V), F_train, Pt[use], sim.apply(P_skin[use]), cfg, device=device)
     if warm is not None:
         warm_start(trainer, warm)
@@ -526,10 +533,13 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
         fit["embedding_template_to_scan_mm"] = _mm(_surface_distance(V, F, R_outer))
         fit["embedding_scan_to_template_mm"] = _mm(_surface_distance(R_outer, outer_F, s2t_points))
     if refine_iterations:
+        stages.start("non-rigid ICP")
         R_outer = refine_nricp(tpl, outer_ids, extend_into_sockets(tpl, outer_ids, R_outer), V, F, sim,
                                iterations=refine_iterations)[outer_ids]
     if project == "scan":
+        stages.start("projection onto the scan")
         R_outer, proj_report = project_onto_scan(R_outer, outer_F, V, F)
+    stages.start("metrics")
     R = extend_into_sockets(tpl, outer_ids, R_outer)
     d_t2s = _surface_distance(V, F, R_outer)
     d_s2t = _surface_distance(R_outer, outer_F, s2t_points)
@@ -546,7 +556,27 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
         "scan_report": {k: v for k, v in rep.__dict__.items()},
         "template_hash": tpl.hash,
     }
+    metrics["stage_seconds"] = stages.finish()
     return Registration(R, skin_F, P, Pt_all, emb, metrics, V, F, rep, sim)
+
+
+class _Stages:
+    """Seconds per stage of a registration, each stage told to ``callback`` as it starts."""
+
+    def __init__(self, callback=None):
+        self.callback, self.seconds, self.current, self.t = callback, {}, None, time.time()
+
+    def start(self, label: str | None) -> None:
+        now = time.time()
+        if self.current is not None:
+            self.seconds[self.current] = round(self.seconds.get(self.current, 0.0) + now - self.t, 2)
+        self.current, self.t = label, now
+        if label is not None and self.callback is not None:
+            self.callback(label)
+
+    def finish(self) -> dict:
+        self.start(None)
+        return dict(self.seconds)
 
 
 def _check_refine_iterations(n) -> None:
