@@ -211,10 +211,11 @@ def _target(template, ict, idx, variant, expression, name):
     return make_target(ict, template, rng, name=name, expression=expression, variant=variant)
 
 
-def refine_sr(template, R_sr, tgt, *, cover: bool = True) -> np.ndarray:
+def refine_sr(template, R_sr, tgt, *, cover: bool = True, cover_points: int | None = None) -> np.ndarray:
     """The SR result refined by register()'s non-rigid ICP (``cover``: its coverage term), in the
     template frame of the SR result's Procrustes fit to the template instead of register's
-    landmark similarity. Returns the template vertices, not yet projected onto the scan."""
+    landmark similarity (``cover_points``: the term's scan points, default register()'s). Returns
+    the template vertices, not yet projected onto the scan."""
     from sphear_core.registration.baselines import landmark_procrustes
     from sphear_core.registration.pipeline import REFINE_ITERATIONS, refine_nricp
     from sphear_core.registration.prior import outer_skin
@@ -223,7 +224,7 @@ def refine_sr(template, R_sr, tgt, *, cover: bool = True) -> np.ndarray:
     ids, _ = outer_skin(template)
     sim = landmark_procrustes(R[ids], template.vertices.astype(np.float64)[ids])
     R[: template.n_skin_vertices] = refine_nricp(template, ids, R, tgt.vertices, tgt.faces, sim,
-                                                 iterations=REFINE_ITERATIONS, cover=cover)
+                                                 iterations=REFINE_ITERATIONS, cover=cover, cover_points=cover_points)
     return R
 
 

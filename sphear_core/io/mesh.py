@@ -294,7 +294,7 @@ def _parse_obj_bulk(path: Path, data: bytes) -> _ObjTables | None:
     """The common OBJ, parsed with whole-file regular expressions and NumPy: every 'v' line of
     one width, 'vt' of 2 or 3 numbers, 'vn' of 3, triangles only, every corner in one format
     with positive indices, at most one material name. None when the file is anything else."""
-    if b"\\\n" in data or b"\\\r\n" in data or b"\0" in data:  # line continuations
+    if b"\\\n" in data or b"\\\r\n" in data or b"\0" in data:  # line continuations; NUL would end the parse
         return None
     found_lines = _OBJ_LINE.findall(data)
 

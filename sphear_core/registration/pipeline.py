@@ -585,14 +585,15 @@ def _check_refine_iterations(n) -> None:
 
 
 def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int = 12,
-                 cover: bool = True) -> np.ndarray:
+                 cover: bool = True, cover_points: int | None = None) -> np.ndarray:
     """Non-rigid ICP of a registration ``R`` (template vertices in scan coordinates) onto the scan.
 
     In the template frame (``sim``: scan -> template), the outer skin ``outer_ids`` is pulled to
     its closest scan points, not to faces on a hole's border, against the template's own shape
     as the smoothness prior (:func:`sphear_core.registration.nricp.nricp_deform`, the stiffness
     decaying 30 -> 1); scan points the skin does not reach (1-10 mm off, not on a hole's border)
-    pull their closest skin points in turn (the coverage term; ``cover=False`` leaves it out).
+    pull their closest skin points in turn (the coverage term; ``cover=False`` leaves it out), at
+    most ``cover_points`` of them (default :data:`COVER_POINTS`).
     Returns the refined skin vertices in scan coordinates.
     """
     from sphear_core.ops.proximity import ExactSurfaceProjector
@@ -613,8 +614,9 @@ def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int
         usable[scan_F.ravel()] = True
         usable[scan_F[border].ravel()] = False
         pick = np.nonzero(usable)[0]
-        if len(pick) > COVER_POINTS:
-            pick = np.sort(np.random.default_rng(0).choice(pick, COVER_POINTS, replace=False))
+        n_cover = COVER_POINTS if cover_points is None else int(cover_points)
+        if len(pick) > n_cover:
+            pick = np.sort(np.random.default_rng(0).choice(pick, n_cover, replace=False))
         pts = (V[pick], vertex_normals(V, scan_F)[pick])
     x = nricp_deform(template, proj, sim.apply(np.asarray(R, np.float64)[:ns]), np.asarray(outer_ids),
                      iterations=iterations, exclude_faces=border, cover=pts)
