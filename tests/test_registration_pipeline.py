@@ -400,6 +400,8 @@ def test_nricp_refinement_covers_a_dent_the_closest_points_alone_span(template):
     # the term's scan points are a random subset: 16 of them over the whole head miss the dent
     out = refine_nricp(template, ids, rest, scan, G, sim, cover=True, cover_points=16)
     assert ExactSurfaceProjector(out, outer_F).project(scan[bump > 0.3])[3].mean() > 0.9 * gap[False], gap
+    with pytest.raises(InputError, match="cover_points must be at least 1"):
+        refine_nricp(template, ids, rest, scan, G, sim, cover=True, cover_points=0)
 
 
 def test_register_refuses_bad_refine_iterations_before_training(template):

@@ -615,6 +615,8 @@ def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int
         usable[scan_F[border].ravel()] = False
         pick = np.nonzero(usable)[0]
         n_cover = COVER_POINTS if cover_points is None else int(cover_points)
+        if n_cover < 1:
+            raise InputError(f"cover_points must be at least 1 (cover=False leaves the term out), got {cover_points!r}")
         if len(pick) > n_cover:
             pick = np.sort(np.random.default_rng(0).choice(pick, n_cover, replace=False))
         pts = (V[pick], vertex_normals(V, scan_F)[pick])
