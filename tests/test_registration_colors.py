@@ -168,17 +168,15 @@ def test_scan_colours_come_from_the_file(tmp_path):
     assert scan_colors(load_mesh(tmp_path / "plain.ply"), tmp_path / "plain.ply") is None
 
 
-def _glb_to_gltf(glb: bytes, image_uri: str | None = None) -> dict:
+def _glb_to_gltf(glb_path, image_uri: str | None = None) -> dict:
     """A .gltf document holding a GLB's json, with the binary chunk as a data URI and, when
     given, the first image replaced by ``image_uri``."""
     import base64
-    import json
-    import struct
 
-    (n_json,) = struct.unpack_from("<I", glb, 12)
-    doc = json.loads(glb[20:20 + n_json])
-    (n_bin,) = struct.unpack_from("<I", glb, 20 + n_json)
-    raw = glb[28 + n_json:28 + n_json + n_bin]
+    from sphear_core.io.gltf import GltfReader
+
+    reader = GltfReader(glb_path)
+    doc, raw = reader.doc, reader.buffer(0)
     doc["buffers"] = [{"byteLength": len(raw), "uri": "data:application/octet-stream;base64," + base64.b64encode(raw).decode()}]
     if image_uri is not None:
         doc["images"][0] = {"uri": image_uri}
@@ -226,7 +224,7 @@ def test_a_glbs_embedded_texture_reaches_the_renders(template, tmp_path, monkeyp
     out.write_image(flat)
     out.close()
     jpeg = (tmp_path / "flat.jpg").read_bytes()
-    glb = (tmp_path / "head.glb").read_bytes()
+    glb = tmp_path / "head.glb"
     doc = _glb_to_gltf(glb, "data:image/jpeg;base64," + base64.b64encode(jpeg).decode())
     (tmp_path / "head.gltf").write_text(json.dumps(doc))
     c = scan_colors(load_mesh(tmp_path / "head.gltf"), tmp_path / "head.gltf")
@@ -283,7 +281,7 @@ def test_a_scan_with_several_textures_is_shown_without_them(tmp_path, caplog):
     # glTF: two primitives, each with its own image
     save_glb(tmp_path / "one.glb", V, F, uv=np.random.default_rng(0).random((len(V), 2)),
              base_color_png=encode_png(np.zeros((4, 4, 3), np.uint8)))
-    doc = _glb_to_gltf((tmp_path / "one.glb").read_bytes())
+    doc = _glb_to_gltf(tmp_path / "one.glb")
     doc["images"].append({"uri": "data:image/png;base64," + base64.b64encode(encode_png(np.ones((2, 2, 3), np.uint8))).decode(),
                           "name": "second"})
     doc["textures"].append({"source": 1})
@@ -298,7 +296,7 @@ def test_a_scan_with_several_textures_is_shown_without_them(tmp_path, caplog):
     # a texture placed by KHR_texture_transform or a second uv set: left out rather than misplaced
     for info, what in (({"index": 0, "extensions": {"KHR_texture_transform": {"scale": [2, 2]}}}, "KHR_texture_transform"),
                        ({"index": 0, "texCoord": 1}, "texCoord 1")):
-        doc = _glb_to_gltf((tmp_path / "one.glb").read_bytes())
+        doc = _glb_to_gltf(tmp_path / "one.glb")
         doc["materials"][0]["pbrMetallicRoughness"]["baseColorTexture"] = info
         (tmp_path / "moved.gltf").write_text(json.dumps(doc))
         m = load_mesh(tmp_path / "moved.gltf")

@@ -215,11 +215,15 @@ class GltfReader:
             stack.extend((c, world, depth + 1) for c in reversed(node.get("children", [])))
         return out
 
+    def _base_color_texture(self, material_index) -> dict:
+        """The material's ``baseColorTexture`` textureInfo ({} when it has none or there is no material)."""
+        if material_index is None:
+            return {}
+        return self._item("materials", material_index).get("pbrMetallicRoughness", {}).get("baseColorTexture") or {}
+
     def _base_color_image(self, material_index) -> tuple[int, dict] | tuple[None, None]:
         """(index, entry) of the material's base-colour image in ``images``, or (None, None)."""
-        if material_index is None:
-            return None, None
-        tex = self._item("materials", material_index).get("pbrMetallicRoughness", {}).get("baseColorTexture")
+        tex = self._base_color_texture(material_index)
         if not tex:
             return None, None
         source = self._item("textures", tex.get("index")).get("source")
@@ -362,8 +366,8 @@ def load_gltf(path) -> MeshData:
         texture = reader.texture_path(material)
         texture_bytes = _embedded_texture(reader, material, f"materials[{material}]")
     elif images:
-        names = [reader._item("images", i).get("name") or reader._item("images", i).get("uri", f"images[{i}]")
-                 for i in sorted(images)]
+        entries = {i: reader._item("images", i) for i in sorted(images)}
+        names = [e.get("name") or e.get("uri", f"images[{i}]") for i, e in entries.items()]
         note = several_textures_note(path, [n if not n.startswith("data:") else "a data URI" for n in names])
     return check_mesh_arrays(path, vertices, all_faces, uv=uv, face_uv=face_uv, normals=nrm,
                              vertex_colors=col, texture_path=texture, texture_bytes=texture_bytes, texture_note=note)
@@ -371,7 +375,7 @@ def load_gltf(path) -> MeshData:
 
 def _unapplied_uv_mapping(reader: GltfReader, material_index) -> list[str]:
     """What a material's base-colour texture does to its uv that the reader would not apply."""
-    tex = reader._item("materials", material_index).get("pbrMetallicRoughness", {}).get("baseColorTexture", {})
+    tex = reader._base_color_texture(material_index)
     out = [f"texCoord {tex['texCoord']}"] if tex.get("texCoord", 0) != 0 else []
     return out + [e for e in tex.get("extensions", {}) if e == "KHR_texture_transform"]
 

@@ -291,15 +291,17 @@ _OBJ_LINE = re.compile(rb"^[ \t]*(v|vt|vn|f|usemtl|mtllib)[ \t]+([^\r\n#]*)", re
 
 
 def _parse_obj_bulk(path: Path, data: bytes) -> _ObjTables | None:
-    """The common OBJ, parsed with whole-file regular expressions and NumPy: every 'v' line of
+    """The common OBJ, parsed with one whole-file regular expression and NumPy: every 'v' line of
     one width, 'vt' of 2 or 3 numbers, 'vn' of 3, triangles only, every corner in one format
     with positive indices, at most one material name. None when the file is anything else."""
     if b"\\\n" in data or b"\\\r\n" in data or b"\0" in data:  # line continuations; NUL would end the parse
         return None
-    found_lines = _OBJ_LINE.findall(data)
+    by_key: dict[bytes, list[bytes]] = {}
+    for key, rest in _OBJ_LINE.findall(data):
+        by_key.setdefault(key, []).append(rest)
 
     def of(key: bytes) -> list[bytes]:
-        return [rest for k, rest in found_lines if k == key]
+        return by_key.get(key, [])
 
     def rows(key: bytes, widths: tuple[int, ...]) -> np.ndarray | None:
         lines = of(key)

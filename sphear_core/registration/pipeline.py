@@ -105,7 +105,8 @@ class ScanColors:
         check_shape(t, f"{name}: texture", (None, None, None))
         if t.shape[2] in (1, 2):  # grey, grey + alpha
             t = t[..., :1].repeat(3, axis=2)
-        t, source = t[..., :3] if t.shape[2] == 4 else t, self.source
+        t = t[..., :3]  # alpha is not shown
+        source = self.source
         if max(t.shape[:2]) > TEXTURE_MAX_SIDE:
             if t.dtype != np.uint8 and t.size and not (t.min() >= 0.0 and t.max() <= 1.0):  # NaN fails too
                 _unit_rgb(t, f"{name}: texture")  # raises, naming the fault (the filter would hide it)
@@ -188,11 +189,12 @@ def _prepare_scan(vertices, faces, name: str):
     F = F.astype(np.int64)
     if F.min() < 0 or F.max() >= len(V):
         raise MeshError(f"{name}: face indices outside [0, {len(V)})")
-    bad = ~np.isfinite(V).all(1)
-    if bad[np.unique(F)].any():
-        raise MeshError(f"{name}: {int(bad[np.unique(F)].sum())} vertices used by faces are NaN or inf")
+    referenced = np.unique(F)
+    bad = ~np.isfinite(V[referenced]).all(1)
+    if bad.any():
+        raise MeshError(f"{name}: {int(bad.sum())} vertices used by faces are NaN or inf")
     notes = []
-    F, kept, n_welded = _weld_coincident(V, F)
+    F, kept, n_welded = _weld_coincident(V, F, referenced)
     if n_welded:
         notes.append(f"{n_welded} vertices at the same position as another merged (a UV or normal seam's copies)")
         log.info("%s: %s", name, notes[-1])
@@ -234,12 +236,12 @@ def _prepare_scan(vertices, faces, name: str):
                             rep.boundary_edges, sub, notes), used, kept
 
 
-def _weld_coincident(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+def _weld_coincident(V: np.ndarray, F: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
     """Faces with every vertex that shares its exact position with an earlier one replaced by that
     one (exporters copy vertices along UV and normal seams, and glTF always does: unwelded, each
     UV island would be a component of its own), a bool per face that is False where a face now
-    uses a vertex twice, and how many vertices were merged."""
-    ref = np.unique(F)
+    uses a vertex twice, and how many vertices were merged. ``ref``: the vertices ``F`` uses
+    (``np.unique(F)``)."""
     _, first, inv = np.unique(V[ref] + 0.0, axis=0, return_index=True, return_inverse=True)  # + 0.0: -0.0 is 0.0
     n_welded = len(ref) - len(first)
     if n_welded:
