@@ -5,7 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sphear_core.ops.topology import component_labels, manifold_report, unique_edges
+from sphear_core.ops.topology import (
+    component_labels,
+    face_components,
+    manifold_report,
+    split_face_components,
+    unique_edges,
+)
 
 
 def _random_graph(rng, n, m):
@@ -31,6 +37,25 @@ def test_component_labels_match_scipy(seed):
     for c in range(k):
         members = np.nonzero(ref == c)[0]
         assert np.all(lab[members] == members.min())
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_face_components_match_scipy_and_split_them_in_order(seed):
+    sparse = pytest.importorskip("scipy.sparse")
+    from scipy.sparse.csgraph import connected_components
+
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(3, 300))
+    F = rng.integers(0, n, (int(rng.integers(1, n)), 3))
+    lab = face_components(F, n)
+    e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]]])
+    _, ref = connected_components(sparse.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)), directed=False)
+    ref = ref[F[:, 0]]
+    # numbered 0..k-1 in scipy's order (each component's smallest vertex), so the same labels once compacted
+    np.testing.assert_array_equal(lab, np.unique(ref, return_inverse=True)[1].ravel())
+    parts = split_face_components(F, n)
+    assert [list(p) for p in parts] == [list(np.nonzero(lab == k)[0]) for k in range(lab.max() + 1)]
+    assert face_components(np.zeros((0, 3), int)).shape == (0,) and split_face_components(np.zeros((0, 3), int)) == []
 
 
 def test_unique_edges_and_manifold_counts_on_a_known_mesh():

@@ -44,6 +44,24 @@ def component_labels(edges: np.ndarray, n: int) -> np.ndarray:
             parent = pp
 
 
+def face_components(faces: np.ndarray, n_vertices: int | None = None) -> np.ndarray:
+    """(F,) per face its connected component (faces sharing a vertex are connected), numbered
+    0 .. k-1 in the order of each component's smallest vertex id."""
+    f = np.asarray(faces, np.int64).reshape(-1, 3)
+    if not len(f):
+        return np.zeros(0, np.int64)
+    n = int(f.max()) + 1 if n_vertices is None else int(n_vertices)
+    root = component_labels(np.concatenate([f[:, [0, 1]], f[:, [1, 2]]]), n)[f[:, 0]]
+    return np.unique(root, return_inverse=True)[1].reshape(-1)
+
+
+def split_face_components(faces: np.ndarray, n_vertices: int | None = None) -> list[np.ndarray]:
+    """The face ids of each connected component of ``faces``, in :func:`face_components` order."""
+    lab = face_components(faces, n_vertices)
+    order = np.argsort(lab, kind="stable")
+    return np.split(order, np.cumsum(np.bincount(lab))[:-1]) if len(lab) else []
+
+
 def edge_face_counts(faces: np.ndarray) -> np.ndarray:
     """Number of faces incident to each undirected edge, in :func:`unique_edges` order."""
     return unique_edges(faces)[1]

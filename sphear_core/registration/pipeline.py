@@ -24,7 +24,7 @@ import numpy as np
 
 from sphear_core._checks import check_shape
 from sphear_core.errors import InputError, MeshError
-from sphear_core.ops.topology import compact, manifold_report
+from sphear_core.ops.topology import compact, face_components, manifold_report
 from sphear_core.registration.projection import PROJECT_MODES, project_onto_scan
 
 log = logging.getLogger(__name__)
@@ -158,15 +158,6 @@ def _shrink_texture(t: np.ndarray, max_side: int) -> np.ndarray:
     return t.reshape(H // k, k, W // k, k, c).mean(axis=(1, 3), dtype=np.float32)
 
 
-def _components(F: np.ndarray, n: int) -> np.ndarray:
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]]])
-    _, lab = connected_components(coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)), directed=False)
-    return lab[F[:, 0]]
-
-
 def prepare_scan(vertices, faces, *, name: str = "scan") -> tuple[np.ndarray, np.ndarray, ScanReport]:
     """Validate a scan and bring it to metres; merge vertices at the same position; keep its
     largest component.
@@ -200,7 +191,7 @@ def _prepare_scan(vertices, faces, name: str):
         log.info("%s: %s", name, notes[-1])
     if not kept.all():
         notes.append(f"{int((~kept).sum())} degenerate faces (a vertex used twice) left out")
-    lab = _components(F[kept], len(V))
+    lab = face_components(F[kept], len(V))
     n_comp = len(np.unique(lab))
     if n_comp > 1:
         tri = V[F[kept]]

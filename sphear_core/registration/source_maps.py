@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from sphear_core.ops.proximity import ExactSurfaceProjector as SurfaceProjector
-from sphear_core.ops.topology import compact
+from sphear_core.ops.topology import compact, face_components
 from sphear_core.registration.prior import close_openings, outer_skin
 
 log = logging.getLogger(__name__)
@@ -56,7 +56,6 @@ def mh_scan(mh, template=None):
     tri = mh.triangles[mh.triangle_group == mh.group_names.index("body")]
     if template is not None:
         from sphear_core.geometry.makehuman import makehuman_alignment
-        from sphear_core.registration.pipeline import _components
 
         align = makehuman_alignment(template, mh)
         X = _transform(align, mh.vertices)
@@ -66,7 +65,7 @@ def mh_scan(mh, template=None):
         if n @ (template.vertices.mean(0) - c) < 0:
             n = -n
         tri = tri[(((X - c) @ n)[tri] > 0).all(1)]
-        label = _components(tri, len(mh.vertices))  # per triangle, as prepare_scan keeps a scan's largest piece
+        label = face_components(tri, len(mh.vertices))  # per triangle, as prepare_scan keeps a scan's largest piece
         tri = tri[label == np.bincount(label).argmax()]
     used, F = compact(tri, len(mh.vertices))
     return close_openings(mh.vertices[used].astype(np.float64), F)

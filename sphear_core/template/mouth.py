@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sphear_core.ops.topology import boundary_loops, compact
+from sphear_core.ops.topology import boundary_loops, compact, split_face_components
 from sphear_core.template.procedural import PartMesh, sweep
 from sphear_core.template.sources import IctFaceKit
 
@@ -32,18 +32,6 @@ class Tooth:
     centroid: np.ndarray
     bite: float  # y of the biting edge
     length: float  # full ICT tooth length (y extent)
-
-
-def _components(V, F):
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    n = len(V)
-    e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]]])
-    g = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
-    _, lab = connected_components(g, directed=False)
-    flab = lab[F[:, 0]]
-    return [np.nonzero(flab == k)[0] for k in np.unique(flab)]
 
 
 def _cut_and_cap(V, F, keep):
@@ -68,7 +56,7 @@ def build_teeth(ict: IctFaceKit) -> list[Tooth]:
     all_y = V[np.unique(tri), 1]
     occlusal = 0.5 * (np.median(all_y[all_y > np.median(all_y)]) + np.median(all_y[all_y <= np.median(all_y)]))
     teeth = []
-    for comp in _components(V, tri):
+    for comp in split_face_components(tri, len(V)):
         F = tri[comp]
         used, tf = compact(F, len(V))
         tv = V[used]

@@ -17,6 +17,7 @@ import logging
 import numpy as np
 
 from sphear_core.ops.proximity import SurfaceProjector
+from sphear_core.ops.topology import split_face_components
 from sphear_core.template.parts import UV_TILES
 
 log = logging.getLogger(__name__)
@@ -47,7 +48,7 @@ def atlas(V: np.ndarray, F: np.ndarray, padding: float = 0.004) -> tuple[np.ndar
     uv = np.asarray(uv, np.float64)
     idx = np.asarray(idx, np.int64)
     area = signed_uv_areas(uv, idx)
-    chart_faces = _uv_components(idx, len(uv))
+    chart_faces = split_face_components(idx, len(uv))
     charts = [np.unique(idx[f]) for f in chart_faces]
     for c, faces in zip(charts, chart_faces, strict=True):
         if area[faces].sum() < 0:
@@ -86,21 +87,6 @@ def shelf_pack(uv: np.ndarray, charts: list[np.ndarray], padding: float) -> np.n
     for i, c in enumerate(charts):
         uv[c] = (uv[c] - lo[i]) * lo_s + pos[i] + padding / 2
     return uv
-
-
-def _uv_components(face_uv: np.ndarray, n_uv: int) -> list[np.ndarray]:
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    e = np.concatenate([face_uv[:, [0, 1]], face_uv[:, [1, 2]]])
-    g = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n_uv, n_uv))
-    _, lab = connected_components(g, directed=False)
-    flab = lab[face_uv[:, 0]]
-    return [np.nonzero(flab == k)[0] for k in np.unique(flab)]
-
-
-def _face_components(F: np.ndarray, n: int) -> list[np.ndarray]:
-    return _uv_components(F, n)
 
 
 def _inside_texels(t: np.ndarray, resolution: int) -> tuple[np.ndarray, np.ndarray]:
@@ -163,7 +149,7 @@ def skin_uvs(sV, sF, flab, v_uv, on_face):
     from sphear_core.template.parts import PART
 
     cand &= ~np.isin(flab, [PART["mouth_socket"], PART["eye_socket_left"], PART["eye_socket_right"], PART["neck_cap"]])
-    comps = _face_components(sF[cand], len(sV))
+    comps = split_face_components(sF[cand], len(sV))
     idx_c = np.nonzero(cand)[0]
     main = idx_c[max(comps, key=len)]
     chart = np.zeros(len(sF), bool)
@@ -180,7 +166,7 @@ def skin_uvs(sV, sF, flab, v_uv, on_face):
             break
         log.info("face chart: removing %d folded or overlapping UV faces", bad.sum())
         chart[np.nonzero(chart)[0][bad]] = False
-        comps = _face_components(sF[chart], len(sV))
+        comps = split_face_components(sF[chart], len(sV))
         keep = np.nonzero(chart)[0][max(comps, key=len)]
         chart[:] = False
         chart[keep] = True
