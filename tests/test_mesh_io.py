@@ -205,6 +205,24 @@ def test_obj_polygons_negative_indices_corner_forms_and_mtl(tmp_path):
     assert plain.uv is None and plain.faces.tolist() == [[0, 1, 2]] and plain.vertex_colors is None
 
 
+def test_obj_map_kd_offset_and_scale_move_the_uv(tmp_path):
+    """map_Kd -s scales a material's texture coordinates and -o offsets them (u v; w is ignored);
+    one image under two different -o / -s is left out with a note, as several images are."""
+    obj = ("mtllib m.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nvt 0 0\nvt 1 0\nvt 0 1\nvt 1 1\n"
+           "usemtl a\nf 1/1 2/2 3/3\nusemtl {b}\nf 2/2 4/4 3/3\n")
+    (tmp_path / "m.mtl").write_text("newmtl a\nmap_Kd -clamp on -s 0.5 0.25 1 -o 0.5 0 0 skin.png\n"
+                                    "newmtl b\nmap_Kd -o 0.5 -s 0.5 0.25 skin.png\n"
+                                    "newmtl c\nmap_Kd -o 0.25 0.5 skin.png\n")
+    (tmp_path / "one.obj").write_text(obj.format(b="b"))
+    mesh = load_mesh(tmp_path / "one.obj")  # a and b: the same image, the same options
+    assert mesh.texture_path == tmp_path / "skin.png" and mesh.texture_note is None
+    np.testing.assert_allclose(mesh.uv, [[0.5, 0.0], [1.0, 0.0], [0.5, 0.25], [1.0, 0.25]])
+    (tmp_path / "two.obj").write_text(obj.format(b="c"))
+    two = load_mesh(tmp_path / "two.obj")
+    assert two.texture_path is None and "different -o / -s" in two.texture_note
+    np.testing.assert_allclose(two.uv, [[0, 0], [1, 0], [0, 1], [1, 1]])  # as written
+
+
 @pytest.mark.parametrize("fmt", ["ascii", "binary_big_endian", "binary_little_endian"])
 def test_ply_formats_with_mixed_polygons_colours_and_uv(tmp_path, fmt):
     verts = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [2, 0, 0]], np.float32)

@@ -214,10 +214,13 @@ def _obj_index(path, lineno: int, token: str, count: int) -> int:
     return i - 1 if i > 0 else count + i
 
 
-def _parse_map_kd(args: list[str]) -> str | None:
-    """The file name after map_Kd's options (options take a fixed number of arguments)."""
+def _parse_map_kd(args: list[str]) -> tuple[str | None, tuple[float, float], tuple[float, float]]:
+    """(file name, uv offset, uv scale) of a map_Kd line's arguments: the name after the options
+    (options take a fixed number of arguments; -o / -s / -t one to three numbers, u v w), and the
+    -o / -s u and v (defaults 0 and 1)."""
     fixed = {"-blendu": 1, "-blendv": 1, "-bm": 1, "-boost": 1, "-cc": 1, "-clamp": 1, "-imfchan": 1,
              "-mm": 2, "-texres": 1, "-type": 1}
+    uvw = {"-o": [0.0, 0.0], "-s": [1.0, 1.0]}
     i = 0
     while i < len(args) and args[i].startswith("-"):
         opt = args[i]
@@ -227,9 +230,11 @@ def _parse_map_kd(args: list[str]) -> str | None:
         else:  # -o / -s / -t take one to three numbers
             n = 0
             while i < len(args) and n < 3 and _is_number(args[i]):
+                if opt in uvw and n < 2:
+                    uvw[opt][n] = float(args[i])
                 i += 1
                 n += 1
-    return " ".join(args[i:]) or None
+    return " ".join(args[i:]) or None, tuple(uvw["-o"]), tuple(uvw["-s"])
 
 
 def _is_number(s: str) -> bool:
@@ -240,9 +245,9 @@ def _is_number(s: str) -> bool:
     return True
 
 
-def _read_mtl(path: Path) -> dict[str, Path]:
-    """Material name -> map_Kd path (resolved against the .mtl folder)."""
-    out: dict[str, Path] = {}
+def _read_mtl(path: Path) -> dict[str, tuple[Path, tuple[float, float], tuple[float, float]]]:
+    """Material name -> (map_Kd path, resolved against the .mtl folder; its uv offset; its uv scale)."""
+    out: dict[str, tuple[Path, tuple[float, float], tuple[float, float]]] = {}
     try:
         text = path.read_text(encoding="utf-8", errors="replace")
     except OSError as exc:
@@ -256,9 +261,9 @@ def _read_mtl(path: Path) -> dict[str, Path]:
         if parts[0] == "newmtl":
             current = " ".join(parts[1:])
         elif parts[0].lower() == "map_kd" and current is not None and current not in out:
-            name = _parse_map_kd(parts[1:])
+            name, offset, scale = _parse_map_kd(parts[1:])
             if name:
-                out[current] = (path.parent / name.replace("\\", "/"))
+                out[current] = (path.parent / name.replace("\\", "/"), offset, scale)
     return out
 
 
@@ -444,7 +449,7 @@ def _obj_mesh(path: Path, t: _ObjTables) -> MeshData:
     elif t.any_n:
         log.warning("%s: only some faces have normals; ignoring vn", path)
 
-    maps: dict[str, Path] = {}
+    maps: dict[str, tuple[Path, tuple[float, float], tuple[float, float]]] = {}
     for lib in t.mtllibs:
         for name, tex in _read_mtl(lib).items():
             maps.setdefault(name, tex)  # the first library to define a material wins
@@ -453,8 +458,16 @@ def _obj_mesh(path: Path, t: _ObjTables) -> MeshData:
         found = sorted({maps[m] for m in named if m in maps})
     else:
         found = list(maps.values())[:1]  # no usemtl: the library's first texture
-    texture = found[0] if len(found) == 1 else None
-    note = several_textures_note(path, [p.name for p in found]) if len(found) > 1 else None
+    texture = found[0][0] if len(found) == 1 else None
+    note = None
+    if len({f[0] for f in found}) > 1:
+        note = several_textures_note(path, sorted({f[0].name for f in found}))
+    elif len(found) > 1:  # one image under several -o / -s
+        note = f"its faces map {found[0][0].name} with {len(found)} different -o / -s options; only one is read"
+        log.warning("%s: texture left out: %s", path, note)
+    elif texture is not None and uv is not None and found[0][1:] != ((0.0, 0.0), (1.0, 1.0)):
+        (ou, ov), (su, sv) = found[0][1:]
+        uv = uv * (su, sv) + (ou, ov)  # map_Kd -s scales the texture coordinates, -o then offsets them
     return check_mesh_arrays(path, vertices, t.faces, uv=uv, face_uv=face_uv, normals=vn,
                              vertex_colors=colors, texture_path=texture, texture_note=note)
 
