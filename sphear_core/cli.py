@@ -124,7 +124,7 @@ def cmd_register(args) -> int:
     scan = Path(args.scan)
     kw = dict(template=template, landmarks=args.landmarks, steps=args.steps, seed=args.seed, device=args.device,
               refine_landmarks="none" if args.no_refine else args.refine,
-              template_landmarks=args.template_landmarks, project=args.project,
+              template_landmarks=args.template_landmarks, project=args.project, orientation=args.orientation,
               refine_iterations=args.refine_iterations, use_colors=args.colors)
     if args.adaptive is not None:
         kw["adaptive_sampling"] = args.adaptive
@@ -215,6 +215,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="show the scan's vertex colours or texture in the automatic landmarks' renders (off by "
                         "default: the template side is found on untextured renders, and colour on the scan side "
                         "alone raised the landmark error on the benchmark; see docs/registration.md)")
+    p.add_argument("--orientation", default="auto", choices=("auto", "given"),
+                   help="auto (default): when the automatic landmarks' views (+Y up, face toward +Z) find no face, "
+                        "try the other 23 axis-aligned orientations (a Z-up scan, ...); given: render the scan as it is")
     p.add_argument("--template-landmarks", default="auto", choices=("auto", "facemesh", "defined"),
                    help="template side of the landmark loss: FaceMesh's view of the template (cancels the "
                         "detector's offsets), the defined 478 points, or auto (facemesh for auto landmarks)")

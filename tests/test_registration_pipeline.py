@@ -467,3 +467,75 @@ def test_register_cli_defaults_are_register_defaults():
     a = build_parser().parse_args(["register", "--scan", "s.ply", "--out", "o"])
     assert a.refine_iterations == REFINE_ITERATIONS and a.adaptive is None and a.lr_warmup is None
     assert a.steps == 10000 and a.project == "scan"
+
+
+def test_axis_orientations_are_the_24_rotations_in_search_order():
+    from sphear_core.landmarks.multiview import axis_orientations, orientation_name
+
+    Rs = axis_orientations()
+    assert len(Rs) == 24 and len({tuple(np.round(R, 6).ravel()) for R in Rs}) == 24
+    for R in Rs:
+        assert np.allclose(R @ R.T, np.eye(3)) and np.isclose(np.linalg.det(R), 1.0)
+    assert np.allclose(Rs[0], np.eye(3)) and orientation_name(Rs[0]) == "up +Y, face toward +Z"
+    assert all(np.allclose(R[1], [0, 0, 1]) for R in Rs[1:5])  # Z-up scans are tried first
+    assert orientation_name(Rs[1]).startswith("up +Z")
+
+
+def test_face_fit_measures_how_face_like_landmarks_are(template):
+    from sphear_core.landmarks.template_facemesh import template_facemesh_landmarks
+    from sphear_core.registration.pipeline import face_fit_mm
+
+    T = template_facemesh_landmarks(template).reliable(template).points(template.vertices, template.faces)
+    a = np.radians(30.0)
+    rot = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    moved = 1.3 * T @ rot.T + [0.1, -0.2, 0.3]  # a similarity: fits exactly
+    assert face_fit_mm(moved, T) < 1e-6
+    rng = np.random.default_rng(0)
+    noisy = moved + rng.normal(0, 2e-3, moved.shape)  # 2 mm per axis at 1.3x: ~2.7 mm RMS in template scale
+    assert 2.0 < face_fit_mm(noisy, T) < 3.5
+    shuffled = moved.copy()
+    shuffled[:468] = moved[rng.permutation(468)]
+    assert face_fit_mm(shuffled, T) > 20.0
+    few = np.full_like(moved, np.nan)
+    few[:50] = moved[:50]
+    assert face_fit_mm(few, T) == np.inf  # fewer than MIN_LANDMARKS points
+
+
+@pytest.mark.mediapipe
+def test_auto_landmarks_find_a_scan_that_comes_upside_down(template):
+    """FaceMesh "finds" an upright face in an upside-down head (its eyes on the mouth): the
+    landmarks are checked against the template's and the scan's axes searched; the landmarks come
+    back as on the upright scan, in the scan's own axes."""
+    pytest.importorskip("mediapipe")
+    from sphear_core.registration.pipeline import FACE_FIT_MAX_MM, scan_landmarks_auto
+    from sphear_core.registration.prior import template_surface
+
+    V, F, _, _ = template_surface(template)
+    P0, info0 = scan_landmarks_auto(V, F, template=template)
+    assert info0["orientation"].startswith("as given") and info0["face_fit_mm"] < FACE_FIT_MAX_MM
+    R = np.stack([[-1.0, 0, 0], [0, -1.0, 0], [0, 0, 1.0]])  # x_sphear = R @ x_scan: up -Y, face toward +Z
+    Vs = V @ R  # the scan in its own axes
+    P_given, info_given = scan_landmarks_auto(Vs, F, template=template, orientation="given")
+    assert info_given["views_detected"] >= 4  # FaceMesh sees a "face" ...
+    from sphear_core.landmarks.template_facemesh import template_facemesh_landmarks
+    from sphear_core.registration.pipeline import face_fit_mm
+
+    T = template_facemesh_landmarks(template).reliable(template).points(template.vertices, template.faces)
+    assert not face_fit_mm(P_given, T) <= FACE_FIT_MAX_MM  # ... that is none
+    P1, info1 = scan_landmarks_auto(Vs, F, template=template)
+    assert info1["orientation"].startswith("rotated: the scan has up -Y, face toward +Z"), info1["orientation"]
+    ok = np.isfinite(P0).all(1)
+    assert np.array_equal(ok, np.isfinite(P1).all(1))
+    assert np.abs(P1[ok] @ R.T - P0[ok]).max() < 5e-4
+    with pytest.raises(InputError, match="orientation"):
+        scan_landmarks_auto(V, F, orientation="z-up")
+
+
+@pytest.mark.mediapipe
+def test_a_scan_without_a_face_is_refused_after_the_orientation_search(template):
+    pytest.importorskip("mediapipe")
+    from sphear_core.registration.pipeline import register
+
+    V, F = _ico(n=4, r=0.1)
+    with pytest.raises(InputError, match=r"only 0 usable skin landmarks.*no other axis-aligned orientation fits better"):
+        register(V, F, template=template, steps=1)

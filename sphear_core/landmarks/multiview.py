@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -30,6 +30,9 @@ __all__ = [
     "occluded_views",
     "detect_landmarks_multiview",
     "landmark_contact_sheet",
+    "axis_orientations",
+    "orientation_name",
+    "find_orientation",
 ]
 
 log = logging.getLogger(__name__)
@@ -149,6 +152,11 @@ def default_views(
     The framed sphere has radius ``min(half the largest bounding-box side, max_radius_m)`` and
     sits as high as it can inside the bounding box, so necks and shoulders do not shrink the face.
     """
+    return head_views(*_head_frame(vertices, max_radius_m), n, width=width, height=height)
+
+
+def _head_frame(vertices, max_radius_m: float = 0.15) -> tuple[np.ndarray, float]:
+    """(centre (3,), radius) of the sphere :func:`default_views` frames."""
     V = as_float_array(vertices, "vertices", (None, 3), np.float64)
     if not len(V):
         raise InputError("vertices is empty")
@@ -160,7 +168,77 @@ def default_views(
     top = V[V[:, 1] >= cy - radius]
     center = 0.5 * (top.min(axis=0) + top.max(axis=0))
     center[1] = cy
-    return head_views(center, radius, n, width=width, height=height)
+    return center, radius
+
+
+def axis_orientations() -> list[np.ndarray]:
+    """The 24 rotations that take a scan's axes onto SPHEAR's (+Y up, face toward +Z), each a
+    (3, 3) matrix ``R`` with ``x_sphear = R @ x_scan``: the identity first, then the scans whose
+    up is +Z (Blender's, many scanners'), then the rest. Row 1 of ``R`` is the scan's up, row 2 its front."""
+    axes = [np.eye(3)[i] * s for i in range(3) for s in (1.0, -1.0)]
+    out = []
+    for up in axes:
+        for front in axes:
+            if abs(up @ front) > 0.5:
+                continue
+            out.append(np.stack([np.cross(up, front), up, front]))
+    return sorted(out, key=lambda R: (not np.allclose(R, np.eye(3)), not np.allclose(R[1], [0, 0, 1]),
+                                      not np.allclose(R[1], [0, 1, 0])))
+
+
+def orientation_name(R: np.ndarray) -> str:
+    """A rotation from :func:`axis_orientations` in words: the scan's up and front axes."""
+    def axis(v):
+        i = int(np.argmax(np.abs(v)))
+        return f"{'+' if v[i] > 0 else '-'}{'XYZ'[i]}"
+
+    return f"up {axis(R[1])}, face toward {axis(R[2])}"
+
+
+def find_orientation(
+    vertices,
+    faces,
+    score: Callable[[np.ndarray], float],
+    *,
+    accept: float,
+    orientations: Sequence[np.ndarray] | None = None,
+    n_probe: int = 3,
+    detector: FaceMeshDetector | None = None,
+    **render_options,
+) -> tuple[np.ndarray | None, float]:
+    """Search ``orientations`` (default :func:`axis_orientations`) for the one in which FaceMesh
+    finds the face: each is rotated into SPHEAR axes, shown in ``n_probe`` frontal views (yaw
+    -40 .. 40 degrees, no pitch, 384 px) and its landmarks triangulated; ``score(points3d)``
+    (478, 3, NaN where not triangulated; lower is better, inf for no face) rates them. The first
+    scoring at most ``accept`` wins, else the best. FaceMesh also "finds" an upright face in an
+    upside-down head (its eyes on the mouth), so the score must judge the 3D landmarks, not the
+    detections.
+
+    ``render_options``: vertex_colors, uv, face_uv, texture, base_color, background (see
+    :func:`render_views`). Returns ``(R, its score)``; R None when no orientation scored finite.
+    """
+    V = as_float_array(vertices, "vertices", (None, 3), np.float64)
+    own = detector is None
+    detector = FaceMeshDetector() if own else detector
+    best, best_score = None, np.inf
+    try:
+        for R in axis_orientations() if orientations is None else orientations:
+            Vr = V @ np.asarray(R, np.float64).T
+            center, radius = _head_frame(Vr)
+            cams = head_views(center, radius, n_probe, pitch_values_deg=(0.0,), yaw_range_deg=(-40.0, 40.0),
+                              width=384, height=384)
+            mv = detect_landmarks_multiview(Vr, faces, cams, supersample=1, detector=detector, **render_options)
+            sc = float(score(np.where(mv.valid[:, None], mv.points3d, np.nan))) if mv.detected.sum() >= 2 else np.inf
+            log.debug("orientation %s: %d of %d probe views found a face, score %.4g", orientation_name(R),
+                      int(mv.detected.sum()), n_probe, sc)
+            if sc < best_score:
+                best, best_score = np.asarray(R, np.float64), sc
+            if sc <= accept:
+                break
+    finally:
+        if own:
+            detector.close()
+    return best, best_score
 
 
 def occluded_views(points3d, cameras: Sequence[Camera], depths: Sequence[np.ndarray], tol_m: float) -> np.ndarray:

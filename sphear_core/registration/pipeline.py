@@ -300,18 +300,21 @@ class Registration:
 
 
 def overlay_image(reg: Registration, size: int = 384) -> np.ndarray:
-    """The scan (grey) with the registered template wireframe (blue), front and side."""
+    """The scan (grey) with the registered template wireframe (blue), front and side, seen in the
+    template's orientation (the alignment's rotation), whatever axes the scan came in."""
     from sphear_core.render import contact_sheet, downsample, look_at, render_wireframe_overlay, shade
 
-    centre = reg.vertices.mean(0)
+    rot = np.asarray(reg.alignment.rotation, np.float64)
+    scan_V, reg_V = np.asarray(reg.scan_vertices, np.float64) @ rot.T, np.asarray(reg.vertices, np.float64) @ rot.T
+    centre = reg_V.mean(0)
     ims = []
     for yaw in (0.0, 60.0):
         a = np.radians(yaw)
         cam = look_at(centre + 0.7 * np.array([np.sin(a), 0.05, np.cos(a)]), centre, fov_deg=28, width=size, height=size)
         big = cam.scaled(2)
-        img = shade(reg.scan_vertices, reg.scan_faces, big, base_color=(0.78, 0.78, 0.78))
+        img = shade(scan_V, reg.scan_faces, big, base_color=(0.78, 0.78, 0.78))
         # the registered skin lies on the scan, so its own visible edges are the ones to draw
-        img = render_wireframe_overlay(img, reg.vertices, reg.faces, big, color=(0.1, 0.3, 0.9), rel_tol=0.01)
+        img = render_wireframe_overlay(img, reg_V, reg.faces, big, color=(0.1, 0.3, 0.9), rel_tol=0.01)
         ims.append(downsample(img, 2))
     return contact_sheet(ims, n_cols=2)
 
@@ -330,8 +333,18 @@ def _refine_mode(refine) -> str:
 
 
 def scan_landmarks_auto(V, F, *, refine="snap", refine_steps: int = 1500, seed: int = 0,
-                        device="cpu", colors: ScanColors | None = None) -> tuple[np.ndarray, dict]:
+                        device="cpu", colors: ScanColors | None = None,
+                        orientation: str = "auto", template=None, name: str = "scan") -> tuple[np.ndarray, dict]:
     """The 478 FaceMesh landmarks of a scan: 16 views, detection, triangulation, then onto the surface.
+
+    The views expect SPHEAR's axes (+Y up, the face toward +Z). ``orientation="auto"`` (default)
+    checks that what they found is a face: fitted by a similarity to the template's FaceMesh
+    points (of ``template``, default the default template), the landmarks must leave at most
+    :data:`FACE_FIT_MAX_MM` RMS (:func:`face_fit_mm`). When they do not, the 23 other
+    axis-aligned orientations are probed (:func:`~sphear_core.landmarks.multiview.find_orientation`:
+    a Z-up scan, one facing -Y, one upside down, ...), the 16 views are rendered in the one that
+    fits best, and the landmarks come back in the scan's own axes; ``info["orientation"]`` says
+    which and ``info["face_fit_mm"]`` gives the fit. "given" renders the scan as it is.
 
     ``colors`` (:class:`ScanColors`, checked against V and F): the renders show the scan's own
     colour; without, a uniform skin tone.
@@ -346,16 +359,79 @@ def scan_landmarks_auto(V, F, *, refine="snap", refine_steps: int = 1500, seed: 
     (3.52 mm without the final step onto the scan) for 150 s more (the A.1 fit, 1500 steps, one
     core), hence "snap" by default.
     """
+    if orientation not in ORIENTATIONS:
+        raise InputError(f"orientation must be one of {ORIENTATIONS}, got {orientation!r}")
+    t0 = time.time()
+    colors = ScanColors() if colors is None else colors.checked(len(V), len(F))
+    P, info = _scan_landmarks(V, F, refine, refine_steps, seed, device, colors)
+    info["orientation"] = "as given (+Y up, face toward +Z)"
+    if orientation == "auto":
+        from sphear_core.landmarks.multiview import axis_orientations, find_orientation, orientation_name
+        from sphear_core.landmarks.template_facemesh import template_facemesh_landmarks
+        from sphear_core.template.template import default_template
+
+        tpl = template or default_template()
+        T = template_facemesh_landmarks(tpl).reliable(tpl).points(tpl.vertices, tpl.faces)
+        fit = face_fit_mm(P, T)
+        info["face_fit_mm"] = round(fit, 3) if np.isfinite(fit) else None
+        if not fit <= FACE_FIT_MAX_MM:
+            t1 = time.time()
+            R, _ = find_orientation(V, F, lambda X: face_fit_mm(X, T, min_points=PROBE_MIN_POINTS),
+                                    accept=FACE_FIT_MAX_MM, orientations=axis_orientations()[1:],
+                                    **colors.render_kwargs())
+            searched = f"{time.time() - t1:.0f} s"
+            P_r = None
+            if R is not None:
+                P_r, info_r = _scan_landmarks(np.asarray(V, np.float64) @ R.T, F, refine, refine_steps, seed,
+                                              device, colors)
+                fit_r = face_fit_mm(P_r, T)
+            if P_r is not None and fit_r < fit:
+                P, info = P_r @ R, info_r  # back into the scan's axes
+                info["orientation"] = f"rotated: the scan has {orientation_name(R)} (found in {searched})"
+                info["face_fit_mm"] = round(fit_r, 3)
+                log.warning("%s: the 16 views with +Y up and the face toward +Z found no face (fit %s mm); the scan "
+                            "has %s (fit %.1f mm)", name, f"{fit:.1f}" if np.isfinite(fit) else "-", orientation_name(R), fit_r)
+            else:
+                found = f"fit a face to {fit:.1f} mm RMS" if np.isfinite(fit) else "are too few to be a face"
+                info["orientation"] += f"; the landmarks {found} and no other axis-aligned orientation fits better ({searched})"
+    info["seconds"] = round(time.time() - t0, 2)
+    return P, info
+
+
+ORIENTATIONS = ("auto", "given")
+FACE_FIT_MAX_MM = 8.0  # landmarks fitting the template's FaceMesh points worse than this start the orientation search
+PROBE_MIN_POINTS = 300  # of the 468 face landmarks, triangulated from the 3 probe views
+
+
+def face_fit_mm(P: np.ndarray, template_points: np.ndarray, min_points: int = MIN_LANDMARKS) -> float:
+    """How face-like landmarks are: the RMS distance (mm, in the template's scale) left by the
+    best similarity from the template's points (478, 3) onto ``P`` (478, 3) over the 468 face
+    points both have; inf with fewer than ``min_points`` of them. About 3-5 mm for the
+    benchmark's heads (neutral and with expressions); tens of mm for what FaceMesh "finds" in
+    an upside-down or sideways head."""
+    from sphear_core.registration.baselines import landmark_procrustes
+
+    P = np.asarray(P, np.float64)[:468]
+    T = np.asarray(template_points, np.float64)[:468]
+    ok = np.isfinite(P).all(1) & np.isfinite(T).all(1)
+    if ok.sum() < max(int(min_points), 4):
+        return float("inf")
+    sim = landmark_procrustes(T[ok], P[ok])
+    if not sim.scale > 0:
+        return float("inf")
+    return float(np.sqrt(np.mean(np.sum((sim.apply(T[ok]) - P[ok]) ** 2, 1))) / sim.scale * 1e3)
+
+
+def _scan_landmarks(V, F, refine, refine_steps, seed, device, colors: ScanColors) -> tuple[np.ndarray, dict]:
+    """:func:`scan_landmarks_auto` in the scan's axes as given."""
     from sphear_core.landmarks.multiview import default_views, detect_landmarks_multiview
 
     mode = _refine_mode(refine)
-    t0 = time.time()
     cams = default_views(V)
-    colors = ScanColors() if colors is None else colors.checked(len(V), len(F))
     mv = detect_landmarks_multiview(V, F, cams, **colors.render_kwargs())
     info = {"views_detected": int(mv.detected.sum()), "views": len(cams), "colour": colors.kind,
             "triangulated": int(mv.valid.sum()), "refine": mode,
-            "triangulation_reproj_px_median": float(np.nanmedian(mv.triangulation.reproj_error_px))}
+            "triangulation_reproj_px_median": _nanmedian(mv.triangulation.reproj_error_px)}
     P = np.where(mv.valid[:, None], mv.points3d, np.nan).astype(np.float64)
     if mode == "snap" and mv.valid.sum() > 0:
         from sphear_core.ops.proximity import snap_to_surface
@@ -371,8 +447,13 @@ def scan_landmarks_auto(V, F, *, refine="snap", refine_steps: int = 1500, seed: 
         P = np.where(rr.valid[:, None], rr.points, P)
         info["refined_reproj_px_median"] = float(np.nanmedian(rr.reproj_error_px))
         info["refine_embedding_steps"] = refine_steps
-    info["seconds"] = round(time.time() - t0, 2)
     return P, info
+
+
+def _nanmedian(x) -> float:
+    """The median of the finite values; NaN (without numpy's warning) when there are none."""
+    x = np.asarray(x, np.float64)
+    return float(np.median(x[np.isfinite(x)])) if np.isfinite(x).any() else float("nan")
 
 
 def _surface_distance(A_V, A_F, points) -> np.ndarray:
@@ -407,10 +488,14 @@ def project_registration(template, vertices, scan_V, scan_F, **options):
 def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10000, seed: int = 0,
              device="cpu", refine_landmarks="snap", template_landmarks="auto", prior="default",
              project="scan", refine_iterations: int = REFINE_ITERATIONS, progress_callback=None, name: str = "scan",
-             colors: ScanColors | None = None, stage_callback=None, **train_options) -> Registration:
+             colors: ScanColors | None = None, stage_callback=None, orientation: str = "auto",
+             **train_options) -> Registration:
     """Register the template's skin to a scan.
 
     ``landmarks``: "auto" or a (478, 3) array in the scan's units (NaN = missing).
+    ``orientation``: for auto landmarks, "auto" (default) finds the scan's up and front axes when
+    it does not come in SPHEAR's (+Y up, face toward +Z), "given" takes it as it is
+    (:func:`scan_landmarks_auto`). With given landmarks any orientation works.
     ``colors``: the scan's vertex colours or texture (:class:`ScanColors`), shown in the automatic
     landmarks' renders; None renders it in a uniform skin tone. Not used with given landmarks.
     ``refine_landmarks``: how auto landmarks are put on the surface (see :func:`scan_landmarks_auto`).
@@ -457,6 +542,8 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
         raise InputError(f"project must be one of {PROJECT_MODES}, got {project!r}")
     if template_landmarks not in TEMPLATE_LANDMARKS:
         raise InputError(f"template_landmarks must be one of {TEMPLATE_LANDMARKS}, got {template_landmarks!r}")
+    if orientation not in ORIENTATIONS:
+        raise InputError(f"orientation must be one of {ORIENTATIONS}, got {orientation!r}")
     _check_refine_iterations(refine_iterations)  # before the training, not after it
     stages = _Stages(stage_callback)
     stages.start("checking the scan")
@@ -469,7 +556,7 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
             raise InputError(f"landmarks must be 'auto' or an array (478, 3), got {landmarks!r}")
         stages.start("landmarks: 16 views, FaceMesh, triangulation")
         P, lm_info = scan_landmarks_auto(V, F, refine=refine_landmarks, seed=seed, device=device,
-                                         colors=colors)
+                                         colors=colors, orientation=orientation, template=tpl, name=name)
         if colors is not None:
             lm_info["colour_source"] = colors.source
     else:
@@ -488,8 +575,9 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
     lm_info["template_landmarks"] = template_landmarks
     use = np.isfinite(P).all(1)[:468] & np.isfinite(Pt).all(1)
     if use.sum() < MIN_LANDMARKS:
+        seen = f" (orientation: {lm_info['orientation']})" if "orientation" in lm_info else ""
         raise InputError(f"{name}: only {int(use.sum())} usable skin landmarks (need at least {MIN_LANDMARKS}); "
-                         "the face may be hidden, cut off or not frontal enough in the rendered views")
+                         f"the face may be hidden, cut off or not frontal enough in the rendered views{seen}")
     P_skin = P[:468]
     sim = landmark_procrustes(P_skin[use], Pt[use])  # scan -> template frame
     rng = np.random.default_rng(seed)
