@@ -125,6 +125,7 @@ def cmd_register(args) -> int:
     kw = dict(template=template, landmarks=args.landmarks, steps=args.steps, seed=args.seed, device=args.device,
               refine_landmarks="none" if args.no_refine else args.refine,
               template_landmarks=args.template_landmarks, project=args.project, orientation=args.orientation,
+              units=args.units,
               refine_iterations=args.refine_iterations, use_colors=args.colors)
     if args.adaptive is not None:
         kw["adaptive_sampling"] = args.adaptive
@@ -215,6 +216,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="show the scan's vertex colours or texture in the automatic landmarks' renders (off by "
                         "default: the template side is found on untextured renders, and colour on the scan side "
                         "alone raised the landmark error on the benchmark; see docs/registration.md)")
+    p.add_argument("--units", default="auto", choices=("auto", "m", "dm", "cm", "mm", "in"),
+                   help="the scan's units (default auto: m, dm, cm or mm from its size; inches are never guessed)")
     p.add_argument("--orientation", default="auto", choices=("auto", "given"),
                    help="auto (default): when the automatic landmarks' views (+Y up, face toward +Z) find no face, "
                         "try the other 23 axis-aligned orientations (a Z-up scan, ...); given: render the scan as it is")

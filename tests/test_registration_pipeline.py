@@ -28,6 +28,44 @@ def test_scan_units_are_detected_and_reported():
         assert (unit == "m") == (not rep.notes)
     with pytest.raises(MeshError, match="does not look like a head"):
         prepare_scan(V * 1e6, F)
+    # inches are never guessed (a head's size in inches reads as cm); given, they are taken
+    _, _, guessed = prepare_scan(V / 0.0254, F)
+    assert guessed.unit_guess == "cm"
+    V3, _, rep = prepare_scan(V / 0.0254, F, units="in")
+    assert rep.unit_guess == "in" and np.allclose(V3, V, atol=1e-9) and "units given as in" in rep.notes[0]
+    V4, _, rep = prepare_scan(V * 1e6, F, units="mm")  # given units are not questioned
+    assert np.allclose(V4, V * 1e3) and rep.unit_scale == 0.001
+
+
+def test_a_face_of_an_implausible_size_is_reported_as_a_unit_error(template, caplog):
+    """The landmark similarity gives the face's size against the template's: a scan in inches read
+    as centimetres has a face 0.39 times the template's, and register says so before training."""
+    import logging
+
+    from sphear_core.registration.pipeline import register
+
+    V = template.vertices[: template.n_skin_vertices].astype(np.float64)
+    F = template.faces[template.skin_faces]
+    P = template.landmark_points(template.vertices, "478").astype(np.float64)
+
+    class Stop(Exception):
+        pass
+
+    def stop_at_training(stage):
+        if stage == "training":
+            raise Stop
+
+    for units, flagged in (("auto", True), ("in", False)):
+        caplog.clear()
+        with caplog.at_level(logging.WARNING, logger="sphear_core.registration.pipeline"), pytest.raises(Stop):
+            register(V / 0.0254, F, template=template, landmarks=P / 0.0254, steps=1, units=units,
+                     stage_callback=stop_at_training)
+        said = [r.getMessage() for r in caplog.records if "times the template's" in r.getMessage()]
+        assert bool(said) == flagged, said
+        if flagged:
+            assert "the face is 0.39 times the template's" in said[0] and "read as cm" in said[0]
+    with pytest.raises(InputError, match="units must be"):
+        register(V, F, template=template, landmarks=P, steps=1, units="furlong")
 
 
 def test_bad_scans_get_named_errors():
@@ -466,7 +504,7 @@ def test_register_cli_defaults_are_register_defaults():
 
     a = build_parser().parse_args(["register", "--scan", "s.ply", "--out", "o"])
     assert a.refine_iterations == REFINE_ITERATIONS and a.adaptive is None and a.lr_warmup is None
-    assert a.steps == 10000 and a.project == "scan"
+    assert a.steps == 10000 and a.project == "scan" and a.units == "auto" and a.orientation == "auto"
 
 
 def test_axis_orientations_are_the_24_rotations_in_search_order():

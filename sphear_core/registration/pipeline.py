@@ -158,16 +158,22 @@ def _shrink_texture(t: np.ndarray, max_side: int) -> np.ndarray:
     return t.reshape(H // k, k, W // k, k, c).mean(axis=(1, 3), dtype=np.float32)
 
 
-def prepare_scan(vertices, faces, *, name: str = "scan") -> tuple[np.ndarray, np.ndarray, ScanReport]:
+UNITS = {"m": 1.0, "dm": 0.1, "cm": 0.01, "mm": 0.001, "in": 0.0254}  # metres per unit
+FACE_SCALE_RANGE = (0.6, 1.6)  # a scan's face this many times the template's is not questioned
+
+
+def prepare_scan(vertices, faces, *, name: str = "scan", units: str = "auto") -> tuple[np.ndarray, np.ndarray, ScanReport]:
     """Validate a scan and bring it to metres; merge vertices at the same position; keep its
     largest component.
 
     Raises MeshError for no faces, NaN/inf vertices or out-of-range indices, naming ``name``.
+    ``units``: "auto" (default) detects m, dm, cm or mm from the bounding box; one of
+    :data:`UNITS` ("m", "dm", "cm", "mm", "in") takes the scan to be in it.
     """
-    return _prepare_scan(vertices, faces, name)[:3]
+    return _prepare_scan(vertices, faces, name, units)[:3]
 
 
-def _prepare_scan(vertices, faces, name: str):
+def _prepare_scan(vertices, faces, name: str, units: str = "auto"):
     """:func:`prepare_scan`, plus the kept vertices (old ids, in their new order) and faces (bool)."""
     V = np.asarray(vertices, np.float64)
     F = np.asarray(faces)
@@ -204,17 +210,23 @@ def _prepare_scan(vertices, faces, name: str):
     used, F = compact(F[kept], len(V))
     V = V[used]
     diag = float(np.linalg.norm(np.ptp(V, axis=0)))
-    scale, unit = 1.0, "m"
-    for factor, u in ((1.0, "m"), (0.1, "dm"), (0.01, "cm"), (0.001, "mm")):
-        if HEAD_SIZE_M[0] <= diag * factor <= HEAD_SIZE_M[1]:
-            scale, unit = factor, u
-            break
+    if units != "auto":
+        scale, unit = UNITS[units], units
+        if scale != 1.0:
+            notes.append(f"units given as {unit} (diagonal {diag:.4g}); scaled by {scale} to metres")
     else:
-        raise MeshError(f"{name}: bounding-box diagonal {diag:.4g} does not look like a head in m, dm, cm or mm")
+        for factor, u in ((1.0, "m"), (0.1, "dm"), (0.01, "cm"), (0.001, "mm")):
+            if HEAD_SIZE_M[0] <= diag * factor <= HEAD_SIZE_M[1]:
+                scale, unit = factor, u
+                break
+        else:
+            raise MeshError(f"{name}: bounding-box diagonal {diag:.4g} does not look like a head in m, dm, cm or mm; "
+                            "give its units (units= / --units)")
+        if scale != 1.0:
+            notes.append(f"scan looks like it is in {unit} (diagonal {diag:.4g}); scaled by {scale} to metres")
+            log.warning("%s: %s", name, notes[-1])
     if scale != 1.0:
         V = V * scale
-        notes.append(f"scan looks like it is in {unit} (diagonal {diag:.4g}); scaled by {scale} to metres")
-        log.warning("%s: %s", name, notes[-1])
     rep = manifold_report(F, len(V))
     if rep.nonmanifold_edges:
         notes.append(f"{rep.nonmanifold_edges} non-manifold edges: kept (training samples the surface, it needs no manifold)")
@@ -489,10 +501,13 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
              device="cpu", refine_landmarks="snap", template_landmarks="auto", prior="default",
              project="scan", refine_iterations: int = REFINE_ITERATIONS, progress_callback=None, name: str = "scan",
              colors: ScanColors | None = None, stage_callback=None, orientation: str = "auto",
-             **train_options) -> Registration:
+             units: str = "auto", **train_options) -> Registration:
     """Register the template's skin to a scan.
 
     ``landmarks``: "auto" or a (478, 3) array in the scan's units (NaN = missing).
+    ``units``: the scan's units, "auto" (default: m, dm, cm or mm from its size) or one of
+    :data:`UNITS`. A face that comes out outside :data:`FACE_SCALE_RANGE` times the template's
+    (the landmark similarity's scale) is noted and logged as a likely unit error.
     ``orientation``: for auto landmarks, "auto" (default) finds the scan's up and front axes when
     it does not come in SPHEAR's (+Y up, face toward +Z), "given" takes it as it is
     (:func:`scan_landmarks_auto`). With given landmarks any orientation works.
@@ -544,11 +559,13 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
         raise InputError(f"template_landmarks must be one of {TEMPLATE_LANDMARKS}, got {template_landmarks!r}")
     if orientation not in ORIENTATIONS:
         raise InputError(f"orientation must be one of {ORIENTATIONS}, got {orientation!r}")
+    if units != "auto" and units not in UNITS:
+        raise InputError(f"units must be 'auto' or one of {sorted(UNITS)}, got {units!r}")
     _check_refine_iterations(refine_iterations)  # before the training, not after it
     stages = _Stages(stage_callback)
     stages.start("checking the scan")
     tpl = template or default_template()
-    V, F, rep, used, kept = _prepare_scan(scan_V, scan_F, name)
+    V, F, rep, used, kept = _prepare_scan(scan_V, scan_F, name, units)
     if colors is not None:  # against the scan as given, then cut as the scan was
         colors = colors.checked(len(scan_V), len(scan_F), name).subset(used, kept)
     if isinstance(landmarks, str):
@@ -580,6 +597,11 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
                          f"the face may be hidden, cut off or not frontal enough in the rendered views{seen}")
     P_skin = P[:468]
     sim = landmark_procrustes(P_skin[use], Pt[use])  # scan -> template frame
+    face_scale = 1.0 / sim.scale  # the scan's face over the template's
+    if not FACE_SCALE_RANGE[0] <= face_scale <= FACE_SCALE_RANGE[1]:
+        rep.notes.append(f"the face is {face_scale:.2f} times the template's: are the units right? (read as "
+                         f"{rep.unit_guess}; give them with units= / --units)")
+        log.warning("%s: %s", name, rep.notes[-1])
     rng = np.random.default_rng(seed)
     F_train = _train_faces(V, F, rng)
     warm = load_prior(None if prior == "default" else prior, template=tpl, device=device) if prior else None
@@ -627,7 +649,7 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
     metrics = {
         "scan": name, "steps": steps, "seed": seed, "device": str(device), "warm_start": warm is not None,
         "seconds": round(time.time() - t0, 2),
-        "landmarks": {**lm_info, "used": int(use.sum())},
+        "landmarks": {**lm_info, "used": int(use.sum()), "face_scale": round(float(face_scale), 4)},
         "template_to_scan_mm": _mm(d_t2s), "scan_to_template_mm": _mm(d_s2t),
         # the same scan points against the whole written mesh: the outer skin above leaves out the
         # sockets and the neck cap, so a scan's bottom (below the neck) counts as error there
