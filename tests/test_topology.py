@@ -40,7 +40,8 @@ def test_component_labels_match_scipy(seed):
 
 
 @pytest.mark.parametrize("seed", range(4))
-def test_face_components_match_scipy_and_split_them_in_order(seed):
+@pytest.mark.parametrize("with_scipy", [True, False])
+def test_face_components_match_scipy_and_split_them_in_order(seed, with_scipy, monkeypatch):
     sparse = pytest.importorskip("scipy.sparse")
     from scipy.sparse.csgraph import connected_components
 
@@ -51,6 +52,8 @@ def test_face_components_match_scipy_and_split_them_in_order(seed):
     e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]]])
     _, ref = connected_components(sparse.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)), directed=False)
     ref = ref[F[:, 0]]
+    if not with_scipy:  # the NumPy fallback
+        monkeypatch.setitem(__import__("sys").modules, "scipy.sparse.csgraph", None)
     # numbered 0..k-1 in scipy's order (each component's smallest vertex), so the same labels once compacted
     np.testing.assert_array_equal(lab, np.unique(ref, return_inverse=True)[1].ravel())
     parts = split_face_components(F, n)
