@@ -1,4 +1,4 @@
-"""Topology and basic differential quantities of triangle meshes (NumPy)."""
+"""Topology and basic differential quantities of triangle meshes (NumPy; scipy's graph components where installed)."""
 
 from __future__ import annotations
 
