@@ -293,15 +293,31 @@ def test_a_scan_with_several_textures_is_shown_without_them(tmp_path, caplog):
     assert m.texture_bytes is None and m.texture_path is None and "2 textures" in m.texture_note
     assert len(m.faces) == 2 * len(F)  # the geometry is all there
     assert scan_colors(m, tmp_path / "two.gltf").kind == "none"
-    # a texture placed by KHR_texture_transform or a second uv set: left out rather than misplaced
-    for info, what in (({"index": 0, "extensions": {"KHR_texture_transform": {"scale": [2, 2]}}}, "KHR_texture_transform"),
-                       ({"index": 0, "texCoord": 1}, "texCoord 1")):
-        doc = _glb_to_gltf(tmp_path / "one.glb")
+    # a texture placed by KHR_texture_transform, or on a second uv set: the uv it reads
+    uv0 = load_mesh(tmp_path / "one.glb").uv
+    gl0 = np.stack([uv0[:, 0], 1.0 - uv0[:, 1]], 1)  # glTF's uv (origin top-left)
+    uv1 = np.random.default_rng(1).random((len(V), 2)).astype(np.float32)
+    doc = _glb_to_gltf(tmp_path / "one.glb")
+    doc["buffers"].append({"byteLength": uv1.nbytes,
+                           "uri": "data:application/octet-stream;base64," + base64.b64encode(uv1.tobytes()).decode()})
+    doc["bufferViews"].append({"buffer": 1, "byteLength": uv1.nbytes})
+    doc["accessors"].append({"bufferView": len(doc["bufferViews"]) - 1, "componentType": 5126, "count": len(V),
+                             "type": "VEC2"})
+    doc["meshes"][0]["primitives"][0]["attributes"]["TEXCOORD_1"] = len(doc["accessors"]) - 1
+    quarter = {"offset": [0, 1], "rotation": np.pi / 2, "scale": [0.5, 0.5]}  # the extension's own example
+    for info, want in (({"index": 0, "texCoord": 1}, uv1),
+                       ({"index": 0, "extensions": {"KHR_texture_transform": quarter}},
+                        np.stack([0.5 * gl0[:, 1], 1.0 - 0.5 * gl0[:, 0]], 1)),
+                       ({"index": 0, "extensions": {"KHR_texture_transform": {"texCoord": 1, "scale": [2, 3]}}},
+                        uv1 * (2, 3))):
         doc["materials"][0]["pbrMetallicRoughness"]["baseColorTexture"] = info
         (tmp_path / "moved.gltf").write_text(json.dumps(doc))
         m = load_mesh(tmp_path / "moved.gltf")
-        assert m.texture_bytes is None and what in m.texture_note
-        assert scan_colors(m, tmp_path / "moved.gltf").source == f"none: {m.texture_note}"
+        assert m.texture_note is None and m.texture_bytes is not None
+        np.testing.assert_allclose(m.uv, np.stack([want[:, 0], 1.0 - want[:, 1]], 1), atol=1e-6)
+        if info.get("extensions", {}).get("KHR_texture_transform") is quarter:
+            # as the extension says, its example reads the image's lower-left quadrant (uv origin bottom-left here)
+            assert (m.uv >= -1e-6).all() and (m.uv <= 0.5 + 1e-6).all() and np.ptp(m.uv, 0).min() > 0.4
 
 
 def test_register_file_shows_a_files_colours_only_when_asked(template, tmp_path, monkeypatch):

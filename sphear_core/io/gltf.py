@@ -322,8 +322,9 @@ def load_gltf(path) -> MeshData:
             verts.append(pos @ lin.T + world[:3, 3])
             faces.append(tri + base)
             base += n
-            if "TEXCOORD_0" in attrs:
-                t = reader.accessor(attrs["TEXCOORD_0"]).astype(np.float64)
+            uv_set, uv_map = _base_color_uv(reader, prim.get("material"))
+            if f"TEXCOORD_{uv_set}" in attrs:
+                t = uv_map(reader.accessor(attrs[f"TEXCOORD_{uv_set}"]).astype(np.float64))
                 uvs.append(np.stack([t[:, 0], 1.0 - t[:, 1]], axis=1))
             else:
                 uvs.append(None)
@@ -349,7 +350,7 @@ def load_gltf(path) -> MeshData:
     if all(u is not None for u in uvs):
         uv, face_uv = np.concatenate(uvs), all_faces
     elif any(u is not None for u in uvs):
-        log.warning("%s: only some primitives have TEXCOORD_0; ignoring uv", path)
+        log.warning("%s: only some primitives have the texture coordinates their base colour uses; ignoring uv", path)
     nrm = np.concatenate(normals) if all(n is not None for n in normals) else None
     col = None
     if any(c is not None for c in colors):
@@ -357,11 +358,7 @@ def load_gltf(path) -> MeshData:
         if all(c is None or np.all(c[:, 3] == 1.0) for c in colors):
             col = col[:, :3]
     texture = texture_bytes = note = None
-    unapplied = sorted({what for m in images.values() for what in _unapplied_uv_mapping(reader, m)})
-    if unapplied:
-        note = f"its base-colour texture uses {' and '.join(unapplied)}, which this reader does not apply to the uv"
-        log.warning("%s: texture left out: %s", path, note)
-    elif len(images) == 1:
+    if len(images) == 1:
         (material,) = images.values()
         texture = reader.texture_path(material)
         texture_bytes = _embedded_texture(reader, material, f"materials[{material}]")
@@ -373,11 +370,23 @@ def load_gltf(path) -> MeshData:
                              vertex_colors=col, texture_path=texture, texture_bytes=texture_bytes, texture_note=note)
 
 
-def _unapplied_uv_mapping(reader: GltfReader, material_index) -> list[str]:
-    """What a material's base-colour texture does to its uv that the reader would not apply."""
+def _base_color_uv(reader: GltfReader, material_index):
+    """(the TEXCOORD set a material's base-colour texture reads, a function applying its
+    ``KHR_texture_transform`` to those (N, 2) glTF uv: scale, then rotation, then offset, as the
+    extension defines it; the identity without one)."""
     tex = reader._base_color_texture(material_index)
-    out = [f"texCoord {tex['texCoord']}"] if tex.get("texCoord", 0) != 0 else []
-    return out + [e for e in tex.get("extensions", {}) if e == "KHR_texture_transform"]
+    ext = tex.get("extensions", {}).get("KHR_texture_transform")
+    uv_set = int(tex.get("texCoord", 0))
+    if not ext:
+        return uv_set, lambda t: t
+    uv_set = int(ext.get("texCoord", uv_set))
+    sx, sy = (float(v) for v in ext.get("scale", (1.0, 1.0)))
+    ox, oy = (float(v) for v in ext.get("offset", (0.0, 0.0)))
+    r = float(ext.get("rotation", 0.0))
+    # rotation as the extension's example reads it (offset (0, 1), rotation 90 degrees, scale 0.5: the
+    # image's lower-left quadrant) and three.js and Blender apply it; its GLSL listing reads as the transpose
+    M = np.array([[np.cos(r), np.sin(r)], [-np.sin(r), np.cos(r)]]) @ np.diag([sx, sy])
+    return uv_set, lambda t: t @ M.T + (ox, oy)
 
 
 def _embedded_texture(reader: GltfReader, material_index, where: str) -> bytes | None:
