@@ -35,6 +35,8 @@ def test_scan_units_are_detected_and_reported():
     assert rep.unit_guess == "in" and np.allclose(V3, V, atol=1e-9) and "units given as in" in rep.notes[0]
     V4, _, rep = prepare_scan(V * 1e6, F, units="mm")  # given units are not questioned
     assert np.allclose(V4, V * 1e3) and rep.unit_scale == 0.001
+    with pytest.raises(InputError, match="units must be"):
+        prepare_scan(V, F, units="ft")
 
 
 def test_a_face_of_an_implausible_size_is_reported_as_a_unit_error(template, caplog):

@@ -175,6 +175,8 @@ def prepare_scan(vertices, faces, *, name: str = "scan", units: str = "auto") ->
 
 def _prepare_scan(vertices, faces, name: str, units: str = "auto"):
     """:func:`prepare_scan`, plus the kept vertices (old ids, in their new order) and faces (bool)."""
+    if units != "auto" and units not in UNITS:
+        raise InputError(f"units must be 'auto' or one of {sorted(UNITS)}, got {units!r}")
     V = np.asarray(vertices, np.float64)
     F = np.asarray(faces)
     if V.ndim != 2 or V.shape[1] != 3:
@@ -559,8 +561,6 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
         raise InputError(f"template_landmarks must be one of {TEMPLATE_LANDMARKS}, got {template_landmarks!r}")
     if orientation not in ORIENTATIONS:
         raise InputError(f"orientation must be one of {ORIENTATIONS}, got {orientation!r}")
-    if units != "auto" and units not in UNITS:
-        raise InputError(f"units must be 'auto' or one of {sorted(UNITS)}, got {units!r}")
     _check_refine_iterations(refine_iterations)  # before the training, not after it
     stages = _Stages(stage_callback)
     stages.start("checking the scan")
