@@ -522,10 +522,10 @@ def test_axis_orientations_are_the_24_rotations_in_search_order():
 
 
 def test_face_fit_measures_how_face_like_landmarks_are(template):
-    from sphear_core.landmarks.template_facemesh import template_facemesh_landmarks
+    from sphear_core.landmarks.template_facemesh import reliable_points
     from sphear_core.registration.pipeline import face_fit_mm
 
-    T = template_facemesh_landmarks(template).reliable(template).points(template.vertices, template.faces)
+    T = reliable_points(template)
     a = np.radians(30.0)
     rot = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
     moved = 1.3 * T @ rot.T + [0.1, -0.2, 0.3]  # a similarity: fits exactly
@@ -547,22 +547,20 @@ def test_auto_landmarks_find_a_scan_that_comes_upside_down(template):
     landmarks are checked against the template's and the scan's axes searched; the landmarks come
     back as on the upright scan, in the scan's own axes."""
     pytest.importorskip("mediapipe")
-    from sphear_core.registration.pipeline import FACE_FIT_MAX_MM, scan_landmarks_auto
+    from sphear_core.landmarks.template_facemesh import reliable_points
+    from sphear_core.registration.pipeline import FACE_FIT_MAX_MM, face_fit_mm, scan_landmarks_auto
     from sphear_core.registration.prior import template_surface
 
     V, F, _, _ = template_surface(template)
-    P0, info0 = scan_landmarks_auto(V, F, template=template)
+    T = reliable_points(template)
+    P0, info0 = scan_landmarks_auto(V, F, template_points=T)
     assert info0["orientation"].startswith("as given") and info0["face_fit_mm"] < FACE_FIT_MAX_MM
     R = np.stack([[-1.0, 0, 0], [0, -1.0, 0], [0, 0, 1.0]])  # x_sphear = R @ x_scan: up -Y, face toward +Z
     Vs = V @ R  # the scan in its own axes
-    P_given, info_given = scan_landmarks_auto(Vs, F, template=template, orientation="given")
+    P_given, info_given = scan_landmarks_auto(Vs, F, template_points=T, orientation="given")
     assert info_given["views_detected"] >= 4  # FaceMesh sees a "face" ...
-    from sphear_core.landmarks.template_facemesh import template_facemesh_landmarks
-    from sphear_core.registration.pipeline import face_fit_mm
-
-    T = template_facemesh_landmarks(template).reliable(template).points(template.vertices, template.faces)
     assert not face_fit_mm(P_given, T) <= FACE_FIT_MAX_MM  # ... that is none
-    P1, info1 = scan_landmarks_auto(Vs, F, template=template)
+    P1, info1 = scan_landmarks_auto(Vs, F, template_points=T)
     assert info1["orientation"].startswith("rotated: the scan has up -Y, face toward +Z"), info1["orientation"]
     ok = np.isfinite(P0).all(1)
     assert np.array_equal(ok, np.isfinite(P1).all(1))

@@ -108,3 +108,10 @@ def template_facemesh_landmarks(template, path=None) -> SurfaceLandmarks:
             return SurfaceLandmarks(np.asarray(mf["face"], np.int64), np.asarray(mf["bary"], np.float64),
                                     np.asarray(mf["valid"], bool))
     return compute_template_facemesh_landmarks(template)
+
+
+def reliable_points(template) -> np.ndarray:
+    """(478, 3) the template's detector-consistent landmarks (:func:`template_facemesh_landmarks`)
+    at its own vertices, NaN where FaceMesh did not find them or they are not reliable
+    (:meth:`SurfaceLandmarks.reliable`): the template side of automatic registration."""
+    return template_facemesh_landmarks(template).reliable(template).points(template.vertices, template.faces)

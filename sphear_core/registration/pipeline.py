@@ -348,12 +348,13 @@ def _refine_mode(refine) -> str:
 
 def scan_landmarks_auto(V, F, *, refine="snap", refine_steps: int = 1500, seed: int = 0,
                         device="cpu", colors: ScanColors | None = None,
-                        orientation: str = "auto", template=None, name: str = "scan") -> tuple[np.ndarray, dict]:
+                        orientation: str = "auto", template_points=None, name: str = "scan") -> tuple[np.ndarray, dict]:
     """The 478 FaceMesh landmarks of a scan: 16 views, detection, triangulation, then onto the surface.
 
     The views expect SPHEAR's axes (+Y up, the face toward +Z). ``orientation="auto"`` (default)
     checks that what they found is a face: fitted by a similarity to the template's FaceMesh
-    points (of ``template``, default the default template), the landmarks must leave at most
+    points (``template_points`` (478, 3), default the default template's
+    :func:`~sphear_core.landmarks.template_facemesh.reliable_points`), the landmarks must leave at most
     :data:`FACE_FIT_MAX_MM` RMS (:func:`face_fit_mm`). When they do not, the 23 other
     axis-aligned orientations are probed (:func:`~sphear_core.landmarks.multiview.find_orientation`:
     a Z-up scan, one facing -Y, one upside down, ...), the 16 views are rendered in the one that
@@ -381,11 +382,13 @@ def scan_landmarks_auto(V, F, *, refine="snap", refine_steps: int = 1500, seed: 
     info["orientation"] = "as given (+Y up, face toward +Z)"
     if orientation == "auto":
         from sphear_core.landmarks.multiview import axis_orientations, find_orientation, orientation_name
-        from sphear_core.landmarks.template_facemesh import template_facemesh_landmarks
-        from sphear_core.template.template import default_template
 
-        tpl = template or default_template()
-        T = template_facemesh_landmarks(tpl).reliable(tpl).points(tpl.vertices, tpl.faces)
+        if template_points is None:
+            from sphear_core.landmarks.template_facemesh import reliable_points
+            from sphear_core.template.template import default_template
+
+            template_points = reliable_points(default_template())
+        T = np.asarray(template_points, np.float64)
         fit = face_fit_mm(P, T)
         info["face_fit_mm"] = round(fit, 3) if np.isfinite(fit) else None
         if not fit <= FACE_FIT_MAX_MM:
@@ -394,19 +397,19 @@ def scan_landmarks_auto(V, F, *, refine="snap", refine_steps: int = 1500, seed: 
                                     accept=FACE_FIT_MAX_MM, orientations=axis_orientations()[1:],
                                     **colors.render_kwargs())
             searched = f"{time.time() - t1:.0f} s"
-            P_r = None
+            fit_r = np.inf
             if R is not None:
                 P_r, info_r = _scan_landmarks(np.asarray(V, np.float64) @ R.T, F, refine, refine_steps, seed,
                                               device, colors)
                 fit_r = face_fit_mm(P_r, T)
-            if P_r is not None and fit_r < fit:
+            found = f"fit a face to {fit:.1f} mm RMS" if np.isfinite(fit) else "are too few to be a face"
+            if fit_r < fit:
                 P, info = P_r @ R, info_r  # back into the scan's axes
                 info["orientation"] = f"rotated: the scan has {orientation_name(R)} (found in {searched})"
                 info["face_fit_mm"] = round(fit_r, 3)
-                log.warning("%s: the 16 views with +Y up and the face toward +Z found no face (fit %s mm); the scan "
-                            "has %s (fit %.1f mm)", name, f"{fit:.1f}" if np.isfinite(fit) else "-", orientation_name(R), fit_r)
+                log.warning("%s: as given (+Y up, face toward +Z) the landmarks %s; the scan has %s (fit %.1f mm)",
+                            name, found, orientation_name(R), fit_r)
             else:
-                found = f"fit a face to {fit:.1f} mm RMS" if np.isfinite(fit) else "are too few to be a face"
                 info["orientation"] += f"; the landmarks {found} and no other axis-aligned orientation fits better ({searched})"
     info["seconds"] = round(time.time() - t0, 2)
     return P, info
@@ -568,12 +571,20 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
     V, F, rep, used, kept = _prepare_scan(scan_V, scan_F, name, units)
     if colors is not None:  # against the scan as given, then cut as the scan was
         colors = colors.checked(len(scan_V), len(scan_F), name).subset(used, kept)
-    if isinstance(landmarks, str):
-        if landmarks != "auto":
-            raise InputError(f"landmarks must be 'auto' or an array (478, 3), got {landmarks!r}")
+    auto = isinstance(landmarks, str)
+    if auto and landmarks != "auto":
+        raise InputError(f"landmarks must be 'auto' or an array (478, 3), got {landmarks!r}")
+    if template_landmarks == "auto":
+        template_landmarks = "facemesh" if auto else "defined"
+    # the template's FaceMesh points, computed once (a template without its committed file renders them): the
+    # template side of L_lmks, and what the automatic landmarks' orientation check fits
+    from sphear_core.landmarks.template_facemesh import reliable_points
+
+    fm_points = reliable_points(tpl) if template_landmarks == "facemesh" or (auto and orientation == "auto") else None
+    if auto:
         stages.start("landmarks: 16 views, FaceMesh, triangulation")
         P, lm_info = scan_landmarks_auto(V, F, refine=refine_landmarks, seed=seed, device=device,
-                                         colors=colors, orientation=orientation, template=tpl, name=name)
+                                         colors=colors, orientation=orientation, template_points=fm_points, name=name)
         if colors is not None:
             lm_info["colour_source"] = colors.source
     else:
@@ -581,13 +592,9 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
         check_shape(P, "landmarks", (478, 3))
         lm_info = {"source": "given"}
     Vt, Ft, Pt, outer_ids = template_surface(tpl)
-    if template_landmarks == "auto":
-        template_landmarks = "facemesh" if isinstance(landmarks, str) else "defined"
     Pt_all = tpl.landmark_points(tpl.vertices.astype(np.float64), "478")
     if template_landmarks == "facemesh":
-        from sphear_core.landmarks.template_facemesh import template_facemesh_landmarks
-
-        Pt_all = template_facemesh_landmarks(tpl).reliable(tpl).points(tpl.vertices, tpl.faces)
+        Pt_all = fm_points
         Pt = Pt_all[:468]
     lm_info["template_landmarks"] = template_landmarks
     use = np.isfinite(P).all(1)[:468] & np.isfinite(Pt).all(1)
