@@ -220,7 +220,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the scan's units (default auto: m, dm, cm or mm from its size; inches are never guessed)")
     p.add_argument("--orientation", default="auto", choices=("auto", "given"),
                    help="auto (default): when the automatic landmarks' views (+Y up, face toward +Z) find no face, "
-                        "try the other 23 axis-aligned orientations (a Z-up scan, ...); given: render the scan as it is")
+                        "try the other 23 axis-aligned orientations (a Z-up scan, ...), and render a face tilted more than 15 "
+                        "degrees again upright; given: render the scan as it is")
     p.add_argument("--template-landmarks", default="auto", choices=("auto", "facemesh", "defined"),
                    help="template side of the landmark loss: FaceMesh's view of the template (cancels the "
                         "detector's offsets), the defined 478 points, or auto (facemesh for auto landmarks)")

@@ -570,6 +570,47 @@ def test_auto_landmarks_find_a_scan_that_comes_upside_down(template):
 
 
 @pytest.mark.mediapipe
+def test_auto_landmarks_render_a_tilted_face_upright(template):
+    """A head tilted between the axes (pitched 35 degrees, rolled 20) is detected as given, its
+    tilt read from the similarity onto the template's points, and rendered again upright: the
+    landmarks come back close to the upright scan's, much closer than the tilted views' ones."""
+    pytest.importorskip("mediapipe")
+    import sphear_core.registration.pipeline as pl
+    from sphear_core.landmarks.template_facemesh import reliable_points
+    from sphear_core.registration.prior import template_surface
+
+    V, F, _, _ = template_surface(template)
+    T = reliable_points(template)
+    P0, info0 = pl.scan_landmarks_auto(V, F, template_points=T)
+    assert info0["face_tilt_deg"] < pl.UPRIGHT_MIN_DEG and "upright" not in info0["orientation"]
+    a, b = np.radians(-35.0), np.radians(20.0)
+    pitch = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+    roll = np.array([[np.cos(b), -np.sin(b), 0], [np.sin(b), np.cos(b), 0], [0, 0, 1]])
+    R = pitch @ roll  # x_scan = R @ x_upright
+    first = []
+    real = pl._scan_landmarks
+
+    def keep_first(*args, **kw):
+        first.append(real(*args, **kw))
+        return first[-1]
+
+    pl._scan_landmarks = keep_first
+    try:
+        P1, info1 = pl.scan_landmarks_auto(V @ R.T, F, template_points=T)
+    finally:
+        pl._scan_landmarks = real
+    assert "views rendered upright" in info1["orientation"], info1["orientation"]
+    assert abs(info1["face_tilt_deg"] - np.degrees(np.arccos((np.trace(R) - 1) / 2))) < 5.0
+
+    def off_mm(P):  # mean distance to the upright scan's landmarks, in the upright axes
+        d = np.linalg.norm(P @ R - P0, axis=1)[:468]
+        return float(np.nanmean(d) * 1e3)
+
+    tilted = off_mm(first[0][0])
+    assert off_mm(P1) < 1.5 and off_mm(P1) < 0.5 * tilted, (off_mm(P1), tilted)
+
+
+@pytest.mark.mediapipe
 def test_a_scan_without_a_face_is_refused_after_the_orientation_search(template):
     pytest.importorskip("mediapipe")
     from sphear_core.registration.pipeline import register

@@ -358,8 +358,11 @@ def scan_landmarks_auto(V, F, *, refine="snap", refine_steps: int = 1500, seed: 
     :data:`FACE_FIT_MAX_MM` RMS (:func:`face_fit_mm`). When they do not, the 23 other
     axis-aligned orientations are probed (:func:`~sphear_core.landmarks.multiview.find_orientation`:
     a Z-up scan, one facing -Y, one upside down, ...), the 16 views are rendered in the one that
-    fits best, and the landmarks come back in the scan's own axes; ``info["orientation"]`` says
-    which and ``info["face_fit_mm"]`` gives the fit. "given" renders the scan as it is.
+    fits best, and the landmarks come back in the scan's own axes. A face tilted between the axes
+    (more than :data:`UPRIGHT_MIN_DEG` in the views, the rotation of that similarity) is then
+    rendered again upright, in its own frame (:func:`_upright_views`). ``info["orientation"]``
+    says what was done, ``info["face_fit_mm"]`` gives the fit and ``info["face_tilt_deg"]`` the
+    tilt the views saw. "given" renders the scan as it is.
 
     ``colors`` (:class:`ScanColors`, checked against V and F): the renders show the scan's own
     colour; without, a uniform skin tone.
@@ -378,6 +381,7 @@ def scan_landmarks_auto(V, F, *, refine="snap", refine_steps: int = 1500, seed: 
         raise InputError(f"orientation must be one of {ORIENTATIONS}, got {orientation!r}")
     t0 = time.time()
     colors = ScanColors() if colors is None else colors.checked(len(V), len(F))
+    V = np.asarray(V, np.float64)
     P, info = _scan_landmarks(V, F, refine, refine_steps, seed, device, colors)
     info["orientation"] = "as given (+Y up, face toward +Z)"
     if orientation == "auto":
@@ -391,6 +395,7 @@ def scan_landmarks_auto(V, F, *, refine="snap", refine_steps: int = 1500, seed: 
         T = np.asarray(template_points, np.float64)
         fit = face_fit_mm(P, T)
         info["face_fit_mm"] = round(fit, 3) if np.isfinite(fit) else None
+        M = np.eye(3)  # the rotation the views were rendered in: x_rendered = M @ x_scan
         if not fit <= FACE_FIT_MAX_MM:
             t1 = time.time()
             R, _ = find_orientation(V, F, lambda X: face_fit_mm(X, T, min_points=PROBE_MIN_POINTS),
@@ -399,25 +404,59 @@ def scan_landmarks_auto(V, F, *, refine="snap", refine_steps: int = 1500, seed: 
             searched = f"{time.time() - t1:.0f} s"
             fit_r = np.inf
             if R is not None:
-                P_r, info_r = _scan_landmarks(np.asarray(V, np.float64) @ R.T, F, refine, refine_steps, seed,
-                                              device, colors)
+                P_r, info_r = _scan_landmarks(V @ R.T, F, refine, refine_steps, seed, device, colors)
                 fit_r = face_fit_mm(P_r, T)
             found = f"fit a face to {fit:.1f} mm RMS" if np.isfinite(fit) else "are too few to be a face"
             if fit_r < fit:
-                P, info = P_r @ R, info_r  # back into the scan's axes
+                P, info, M, fit = P_r @ R, info_r, R, fit_r  # back into the scan's axes
                 info["orientation"] = f"rotated: the scan has {orientation_name(R)} (found in {searched})"
                 info["face_fit_mm"] = round(fit_r, 3)
                 log.warning("%s: as given (+Y up, face toward +Z) the landmarks %s; the scan has %s (fit %.1f mm)",
                             name, found, orientation_name(R), fit_r)
             else:
                 info["orientation"] += f"; the landmarks {found} and no other axis-aligned orientation fits better ({searched})"
+        if np.isfinite(fit):
+            P, info = _upright_views(V, F, P, info, M, T, fit, name, (refine, refine_steps, seed, device, colors))
     info["seconds"] = round(time.time() - t0, 2)
     return P, info
 
 
 ORIENTATIONS = ("auto", "given")
+UPRIGHT_MIN_DEG = 15.0  # a face tilted more than this in the views is rendered again upright (_upright_views)
 FACE_FIT_MAX_MM = 8.0  # landmarks fitting the template's FaceMesh points worse than this start the orientation search
 PROBE_MIN_POINTS = 300  # of the 468 face landmarks, triangulated from the 3 probe views
+
+
+def _upright_views(V, F, P, info, M, T, fit, name, options) -> tuple[np.ndarray, dict]:
+    """Render the 16 views again with the face upright when the views ``M`` saw it tilted.
+
+    The face's tilt is the rotation of the similarity from the template's FaceMesh points ``T``
+    onto the landmarks ``P`` (scan axes), as the views saw it (``M``: x_rendered = M @ x_scan).
+    Beyond :data:`UPRIGHT_MIN_DEG` the scan is rendered in the face's own frame (the template's
+    pose, as its points were found) and detected again; the new landmarks are kept when they fit
+    the template's points no worse (RMS ``fit``, mm). The benchmark's upright heads tilt up to
+    10 degrees by their own pose, and re-rendering those in their face's frame did not help."""
+    tilt = M @ face_rotation(P, T)
+    angle = rotation_angle_deg(tilt)
+    info["face_tilt_deg"] = round(angle, 2)
+    if not angle > UPRIGHT_MIN_DEG:
+        return P, info
+    t1 = time.time()
+    U = tilt.T @ M  # x_upright = U @ x_scan
+    P_u, info_u = _scan_landmarks(V @ U.T, F, *options)
+    P_u = P_u @ U
+    fit_u = face_fit_mm(P_u, T)
+    took = f"{time.time() - t1:.0f} s"
+    if not fit_u <= fit:
+        info["orientation"] += (f"; the face is tilted {angle:.0f} degrees, and views rendered upright fit "
+                                f"the template worse ({fit_u:.1f} against {fit:.1f} mm RMS, {took}): not used")
+        return P, info
+    info_u["orientation"] = info["orientation"] + f"; the face is tilted {angle:.0f} degrees: views rendered upright ({took})"
+    info_u["face_fit_mm"] = round(fit_u, 3)
+    info_u["face_tilt_deg"] = info["face_tilt_deg"]
+    log.info("%s: the face is tilted %.0f degrees in the views; rendered upright (fit %.1f -> %.1f mm)",
+             name, angle, fit, fit_u)
+    return P_u, info_u
 
 
 def face_fit_mm(P: np.ndarray, template_points: np.ndarray, min_points: int = MIN_LANDMARKS) -> float:
@@ -426,17 +465,37 @@ def face_fit_mm(P: np.ndarray, template_points: np.ndarray, min_points: int = MI
     points both have; inf with fewer than ``min_points`` of them. About 3-5 mm for the
     benchmark's heads (neutral and with expressions); tens of mm for what FaceMesh "finds" in
     an upside-down or sideways head."""
+    fitted = _face_similarity(P, template_points, min_points)
+    if fitted is None:
+        return float("inf")
+    sim, T, P = fitted
+    return float(np.sqrt(np.mean(np.sum((sim.apply(T) - P) ** 2, 1))) / sim.scale * 1e3)
+
+
+def face_rotation(P: np.ndarray, template_points: np.ndarray, min_points: int = MIN_LANDMARKS) -> np.ndarray:
+    """(3, 3) rotation of the similarity from the template's points onto the landmarks ``P`` (as
+    :func:`face_fit_mm`): how the face is turned against the template's; the identity when too
+    few points fit."""
+    fitted = _face_similarity(P, template_points, min_points)
+    return np.eye(3) if fitted is None else np.asarray(fitted[0].rotation, np.float64)
+
+
+def rotation_angle_deg(R: np.ndarray) -> float:
+    """The angle (degrees) of a rotation matrix (3, 3)."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def _face_similarity(P, template_points, min_points):
+    """(similarity template -> P, the template's points, P's) over the face points both have, or None."""
     from sphear_core.registration.baselines import landmark_procrustes
 
     P = np.asarray(P, np.float64)[:468]
     T = np.asarray(template_points, np.float64)[:468]
     ok = np.isfinite(P).all(1) & np.isfinite(T).all(1)
     if ok.sum() < max(int(min_points), 4):
-        return float("inf")
+        return None
     sim = landmark_procrustes(T[ok], P[ok])
-    if not sim.scale > 0:
-        return float("inf")
-    return float(np.sqrt(np.mean(np.sum((sim.apply(T[ok]) - P[ok]) ** 2, 1))) / sim.scale * 1e3)
+    return (sim, T[ok], P[ok]) if sim.scale > 0 else None
 
 
 def _scan_landmarks(V, F, refine, refine_steps, seed, device, colors: ScanColors) -> tuple[np.ndarray, dict]:
@@ -514,7 +573,8 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
     :data:`UNITS`. A face that comes out outside :data:`FACE_SCALE_RANGE` times the template's
     (the landmark similarity's scale) is noted and logged as a likely unit error.
     ``orientation``: for auto landmarks, "auto" (default) finds the scan's up and front axes when
-    it does not come in SPHEAR's (+Y up, face toward +Z), "given" takes it as it is
+    it does not come in SPHEAR's (+Y up, face toward +Z) and renders a tilted face upright, "given"
+    takes it as it is
     (:func:`scan_landmarks_auto`). With given landmarks any orientation works.
     ``colors``: the scan's vertex colours or texture (:class:`ScanColors`), shown in the automatic
     landmarks' renders; None renders it in a uniform skin tone. Not used with given landmarks.

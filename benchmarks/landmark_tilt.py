@@ -1,0 +1,137 @@
+"""Automatic landmarks of tilted scans: rendered as given, and rendered again upright.
+
+The 16 landmark views expect a head in SPHEAR's axes (+Y up, face toward +Z). A real scan is
+often tilted between the axes (a scanner's frame, a head held pitched). Each benchmark target is
+turned by a few fixed tilts, and its landmarks are found three ways:
+
+- ``upright``: the target as it is (the benchmark's setting);
+- ``given``: the tilted target rendered as it comes (``scan_landmarks_auto(orientation="given")``);
+- ``auto``: ``scan_landmarks_auto``'s default, which reads the face's tilt from the similarity
+  onto the template's FaceMesh points and renders a face tilted more than ``UPRIGHT_MIN_DEG``
+  again upright.
+
+Each snapped landmark is scored against the ground truth of the template landmark it is matched
+to (as ``landmark_colors.py`` does), after turning it back into the upright target's axes.
+
+    python benchmarks/landmark_tilt.py --targets clean_neutral_00 mh_clean_expr_03 noise_expr_02 --out DIR
+
+Prints a table (mean error in mm per target and tilt), writes ``landmark_tilt.json`` and
+``landmark_tilt.png`` (error per tilt, as given against auto) into ``--out``; resumes from the JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import registration as bench  # noqa: E402
+from landmark_colors import errors  # noqa: E402
+
+
+def _rot(axis: str, deg: float) -> np.ndarray:
+    a = np.radians(deg)
+    c, s = np.cos(a), np.sin(a)
+    return {"x": np.array([[1, 0, 0], [0, c, -s], [0, s, c]]),
+            "y": np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]),
+            "z": np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])}[axis]
+
+
+# x_scan = R @ x_upright; pitch is about X, yaw about Y, roll about Z
+TILTS = {
+    "pitch 20": _rot("x", 20),
+    "roll 25, yaw 15": _rot("z", 25) @ _rot("y", 15),
+    "pitch -35, roll 20": _rot("x", -35) @ _rot("z", 20),
+    "roll 50": _rot("z", 50),
+    "pitch 45, yaw 30": _rot("x", 45) @ _rot("y", 30),
+}
+
+
+def main(argv=None) -> int:
+    from sphear_core.landmarks.template_facemesh import reliable_points, template_facemesh_landmarks
+    from sphear_core.registration.pipeline import scan_landmarks_auto
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--targets", nargs="+", default=["clean_neutral_00", "mh_clean_expr_03", "noise_expr_02"],
+                    help="benchmark target names, <variant>_<neutral|expr>_<index> (registration.py's)")
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    res_path = out / "landmark_tilt.json"
+    res = json.loads(res_path.read_text())["targets"] if res_path.exists() else {}
+    template, ict = bench.load_template(), bench.load_ict()
+    lm = template_facemesh_landmarks(template).reliable(template)
+    T = reliable_points(template)
+    t0 = time.time()
+    for name in args.targets:
+        variant, kind, idx = name.rsplit("_", 2)
+        tgt = None
+        for tilt, R in TILTS.items():
+            key = f"{name} | {tilt}"
+            if key in res:
+                continue
+            if tgt is None:
+                tgt = bench._target(template, ict, int(idx), variant, kind == "expr", name)
+                P0, _ = scan_landmarks_auto(tgt.vertices, tgt.faces, template_points=T)
+                e0 = float(np.nanmean(errors(template, tgt, P0, lm)))
+            Vs = np.asarray(tgt.vertices, np.float64) @ R.T
+            t1 = time.time()
+            Pg, _ = scan_landmarks_auto(Vs, tgt.faces, template_points=T, orientation="given")
+            t2 = time.time()
+            Pa, info = scan_landmarks_auto(Vs, tgt.faces, template_points=T)
+            row = {"upright_mm": e0, "given_mm": float(np.nanmean(errors(template, tgt, Pg @ R, lm))),
+                   "auto_mm": float(np.nanmean(errors(template, tgt, Pa @ R, lm))),
+                   "given_points": int(np.isfinite(Pg).all(1)[:468].sum()),
+                   "auto_points": int(np.isfinite(Pa).all(1)[:468].sum()),
+                   "face_tilt_deg": info.get("face_tilt_deg"), "orientation": info["orientation"],
+                   "given_s": round(t2 - t1, 1), "auto_s": round(time.time() - t2, 1)}
+            res[key] = row
+            print(f"  {key}: tilt {row['face_tilt_deg']} deg, upright {e0:.2f}, given {row['given_mm']:.2f}, "
+                  f"auto {row['auto_mm']:.2f} mm ({row['auto_s']:.0f} s)", flush=True)
+            res_path.write_text(json.dumps({"targets": res}, indent=1))
+    rows = [(k, v) for k, v in res.items() if k.split(" | ")[0] in args.targets]
+    lines = [f"automatic landmark error against ground truth on tilted targets, mm ({len(rows)} cases)",
+             f"{'target | tilt':40s} {'tilt':>5s} {'upright':>8s} {'given':>7s} {'auto':>7s}  auto rendered upright"]
+    for k, v in rows:
+        lines.append(f"{k:40s} {v['face_tilt_deg']:5.1f} {v['upright_mm']:8.2f} {v['given_mm']:7.2f} {v['auto_mm']:7.2f}  "
+                     f"{'yes' if 'views rendered upright (' in v['orientation'] else 'no'}")
+    mean = {m: float(np.mean([v[f"{m}_mm"] for _, v in rows])) for m in ("upright", "given", "auto")}
+    lines.append(f"{'mean':40s} {'':5s} {mean['upright']:8.2f} {mean['given']:7.2f} {mean['auto']:7.2f}  "
+                 f"auto lower than given on {sum(v['auto_mm'] < v['given_mm'] - 1e-9 for _, v in rows)} of {len(rows)}")
+    print("\n".join(lines))
+    (out / "landmark_tilt.txt").write_text("\n".join(lines) + "\n")
+    res_path.write_text(json.dumps({"targets": res, "summary": mean, "seconds": time.time() - t0}, indent=1))
+    _plot(out / "landmark_tilt.png", rows)
+    return 0
+
+
+def _plot(path, rows):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(9, 4), dpi=110)
+    x = np.arange(len(rows))
+    for off, m, c in ((-0.27, "upright", "0.6"), (0.0, "given", "tab:red"), (0.27, "auto", "tab:blue")):
+        ax.bar(x + off, [v[f"{m}_mm"] for _, v in rows], 0.27, color=c,
+               label={"upright": "target upright", "given": "tilted, as given", "auto": "tilted, auto"}[m])
+    ax.set_xticks(x, [k.replace(" | ", "\n") for k, _ in rows], fontsize=6, rotation=90)
+    ax.set_ylabel("mean landmark error (mm)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
