@@ -215,12 +215,29 @@ def test_obj_map_kd_offset_and_scale_move_the_uv(tmp_path):
                                     "newmtl c\nmap_Kd -o 0.25 0.5 skin.png\n")
     (tmp_path / "one.obj").write_text(obj.format(b="b"))
     mesh = load_mesh(tmp_path / "one.obj")  # a and b: the same image, the same options
-    assert mesh.texture_path == tmp_path / "skin.png" and mesh.texture_note is None
+    assert mesh.texture_path == tmp_path / "skin.png" and mesh.textures is None
     np.testing.assert_allclose(mesh.uv, [[0.5, 0.0], [1.0, 0.0], [0.5, 0.25], [1.0, 0.25]])
     (tmp_path / "two.obj").write_text(obj.format(b="c"))
-    two = load_mesh(tmp_path / "two.obj")
-    assert two.texture_path is None and "different -o / -s" in two.texture_note
-    np.testing.assert_allclose(two.uv, [[0, 0], [1, 0], [0, 1], [1, 1]])  # as written
+    two = load_mesh(tmp_path / "two.obj")  # a and c: the image under two options, per face
+    assert two.texture_path is None and two.textures == (tmp_path / "skin.png",)
+    assert two.face_texture.tolist() == [0, 0]
+    np.testing.assert_allclose(two.uv[two.face_uv], [[[0.5, 0.0], [1.0, 0.0], [0.5, 0.25]],
+                                                     [[1.25, 0.5], [1.25, 1.5], [0.25, 1.5]]])
+
+
+def test_obj_materials_per_face_are_the_same_from_both_parsers(tmp_path):
+    """The usemtl in force at each face, from the whole-file parser and the line parser alike."""
+    from sphear_core.io.mesh import _parse_obj_bulk, _parse_obj_lines
+
+    data = (b"mtllib m.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nf 1 2 3\nusemtl a\nf 2 4 3\nf 1 2 4\n"
+            b"  usemtl  b \nf 1 3 4\nusemtl a\nf 1 2 3\n")
+    path = tmp_path / "m.obj"
+    bulk, lines = _parse_obj_bulk(path, data), _parse_obj_lines(path, data)
+    assert bulk is not None  # the fast path took it
+    for t in (bulk, lines):
+        assert [t.materials[i] for i in t.face_material] == [None, "a", "a", "b", "a"]
+    quads = _parse_obj_lines(path, data.replace(b"f 1 2 3\nusemtl a", b"f 1 2 4 3\nusemtl a"))
+    assert [quads.materials[i] for i in quads.face_material] == [None, None, "a", "a", "b", "a"]  # a fanned quad
 
 
 @pytest.mark.parametrize("fmt", ["ascii", "binary_big_endian", "binary_little_endian"])
@@ -551,13 +568,14 @@ def _obj_cases(rng):
         "vt3_comments_crlf_indent": ["# a scan", "o head", "g skin", "s 1"] + ["  " + x for x in lines("v", v)]
         + lines("vt", np.hstack([uv, np.zeros((n, 1))])) + [x + "  # c" for x in faces("{i}/{i}")],
         "one_material": ["mtllib m.mtl", "usemtl skin"] + lines("v", v) + lines("vt", uv) + faces("{i}/{i}"),
+        "two_materials": ["mtllib m.mtl", "usemtl skin"] + lines("v", v) + lines("vt", uv) + faces("{i}/{i}")[:5]
+        + ["usemtl other"] + faces("{i}/{i}")[5:],
     }
     lines_only = {  # the bulk path declines: the line parser reads them
         "relative": lines("v", v) + ["f " + " ".join(str(i - n) for i in tri) for tri in f],
         "quads": lines("v", v) + ["f 1 2 3 4"] + faces("{i}"),
         "mixed_width": lines("v", v[:5]) + lines("v", np.hstack([v[5:], np.ones((n - 5, 1))])) + faces("{i}"),
         "mixed_corners": lines("v", v) + lines("vt", uv) + faces("{i}/{i}")[:-1] + ["f 1 2 3"],
-        "two_materials": ["usemtl a"] + lines("v", v) + faces("{i}")[:5] + ["usemtl b"] + faces("{i}")[5:],
         "continuation": lines("v", v)[:-1] + ["v 1 \\", " 2 3"] + faces("{i}"),
     }
     return bulk, lines_only
@@ -567,7 +585,7 @@ def test_obj_bulk_path_reads_what_the_line_parser_reads(tmp_path):
     from sphear_core.io import mesh as m
 
     bulk, lines_only = _obj_cases(np.random.default_rng(0))
-    (tmp_path / "m.mtl").write_text("newmtl skin\nmap_Kd skin.png\n")
+    (tmp_path / "m.mtl").write_text("newmtl skin\nmap_Kd skin.png\nnewmtl other\nmap_Kd other.png\n")
     for name, body in {**bulk, **lines_only}.items():
         sep = "\r\n" if "crlf" in name else "\n"
         path = tmp_path / f"{name}.obj"
@@ -582,8 +600,13 @@ def test_obj_bulk_path_reads_what_the_line_parser_reads(tmp_path):
             assert (a is None) == (b is None), (name, field)
             if a is not None:
                 np.testing.assert_array_equal(a, b, err_msg=f"{name}: {field}")
-        assert got.texture_path == ref.texture_path, name
+        assert got.texture_path == ref.texture_path and got.textures == ref.textures, name
+        assert (got.face_texture is None) == (ref.face_texture is None), name
+        if got.face_texture is not None:
+            np.testing.assert_array_equal(got.face_texture, ref.face_texture, err_msg=name)
     assert load_mesh(tmp_path / "one_material.obj").texture_path.name == "skin.png"
+    two = load_mesh(tmp_path / "two_materials.obj")
+    assert [t.name for t in two.textures] == ["other.png", "skin.png"] and two.face_texture[:5].tolist() == [1] * 5
 
 
 def test_obj_bulk_path_leaves_bad_files_to_the_line_parser(tmp_path):

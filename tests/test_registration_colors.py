@@ -247,9 +247,11 @@ def test_a_glbs_embedded_texture_reaches_the_renders(template, tmp_path, monkeyp
     assert scan_colors(m, tmp_path / "noview.gltf") is None
 
 
-def test_a_scan_with_several_textures_is_shown_without_them(tmp_path, caplog):
-    """Faces that sample different textures cannot be shown with one; the texture is left out
-    and why is said, and one texture shared by several materials is still read."""
+def test_a_scan_with_several_textures_is_shown_with_each(tmp_path, caplog):
+    """A photogrammetry scan's faces sample several images: each face keeps its own (OBJ: the
+    usemtl in force; glTF: its primitive's material), and the renders get one atlas in which every
+    face reads the colour its own image has at its uv; an unreadable image's faces show the skin
+    tone; one image shared by several materials is still one texture."""
     import base64
     import json
 
@@ -258,6 +260,8 @@ def test_a_scan_with_several_textures_is_shown_without_them(tmp_path, caplog):
     from sphear_core.io.gltf import save_glb
     from sphear_core.io.mesh import load_mesh
     from sphear_core.io.png import encode_png, write_png
+    from sphear_core.landmarks.multiview import SKIN_RGB
+    from sphear_core.render.shade import _sample_bilinear
 
     s = trimesh.creation.icosphere(subdivisions=1, radius=0.1)
     V, F = np.asarray(s.vertices), np.asarray(s.faces)
@@ -266,23 +270,46 @@ def test_a_scan_with_several_textures_is_shown_without_them(tmp_path, caplog):
     first_face = next(i for i, line in enumerate(text) if line.startswith("f "))
     text.insert(first_face + 10, "usemtl other")  # the last faces use a second material
     path.write_text("\n".join(text) + "\n")
-    write_png(tmp_path / "skin.png", np.zeros((4, 4, 3), np.uint8))
-    write_png(tmp_path / "skin2.png", np.zeros((4, 4, 3), np.uint8))
+    rng = np.random.default_rng(3)
+    images = {"skin.png": rng.integers(0, 256, (6, 9, 3), dtype=np.uint8),
+              "skin2.png": rng.integers(0, 256, (5, 4, 3), dtype=np.uint8)}
+    for name, im in images.items():
+        write_png(tmp_path / name, im)
     (tmp_path / "head.mtl").write_text("newmtl skin\nmap_Kd skin.png\nnewmtl other\nmap_Kd skin2.png\n")
-    with caplog.at_level("WARNING"):
-        m = load_mesh(path)
-    assert m.texture_path is None and "2 textures (skin.png, skin2.png)" in m.texture_note
-    assert "texture left out" in caplog.text
+    m = load_mesh(path)
+    assert m.texture_path is None and [t.name for t in m.textures] == ["skin.png", "skin2.png"]
+    assert m.face_texture.tolist() == [0] * 10 + [1] * (len(F) - 10)
+
+    def colours(c, mesh):  # (F, 3): each face's colour at its uv centroid, in the renders' texture
+        return _sample_bilinear(np.asarray(c.texture, np.float64), c.uv[c.face_uv].mean(1))
+
+    def own(mesh, name):  # the same, read from the face's own image
+        return _sample_bilinear(images[name] / 255.0, mesh.uv[mesh.face_uv].mean(1))
+
     c = scan_colors(m, path)
-    assert c.kind == "none" and c.source == f"none: {m.texture_note}"
+    assert c.kind == "texture" and "2 textures (skin.png, skin2.png) packed into one" in c.source
+    got = colours(c, m)
+    np.testing.assert_allclose(got[:10], own(m, "skin.png")[:10], atol=1e-5)
+    np.testing.assert_allclose(got[10:], own(m, "skin2.png")[10:], atol=1e-5)
+    (tmp_path / "skin2.png").unlink()
+    with caplog.at_level("WARNING"):
+        c = scan_colors(m, path)
+    assert "skin2.png unreadable, its faces in skin tone" in c.source and "skin2.png" in caplog.text
+    got = colours(c, m)
+    np.testing.assert_allclose(got[:10], own(m, "skin.png")[:10], atol=1e-5)
+    np.testing.assert_allclose(got[10:], np.tile(SKIN_RGB, (len(F) - 10, 1)), atol=1e-6)
+    (tmp_path / "skin.png").unlink()
+    assert scan_colors(m, path).source.startswith("none: its 2 textures are unreadable")
     (tmp_path / "head.mtl").write_text("newmtl skin\nmap_Kd skin.png\nnewmtl other\nmap_Kd skin.png\n")
     m = load_mesh(path)
-    assert m.texture_path.name == "skin.png" and m.texture_note is None
+    assert m.texture_path.name == "skin.png" and m.textures is None
     # glTF: two primitives, each with its own image
+    red, blue = np.zeros((4, 4, 3), np.uint8), np.zeros((2, 2, 3), np.uint8)
+    red[..., 0], blue[..., 2] = 200, 150
     save_glb(tmp_path / "one.glb", V, F, uv=np.random.default_rng(0).random((len(V), 2)),
-             base_color_png=encode_png(np.zeros((4, 4, 3), np.uint8)))
+             base_color_png=encode_png(red))
     doc = _glb_to_gltf(tmp_path / "one.glb")
-    doc["images"].append({"uri": "data:image/png;base64," + base64.b64encode(encode_png(np.ones((2, 2, 3), np.uint8))).decode(),
+    doc["images"].append({"uri": "data:image/png;base64," + base64.b64encode(encode_png(blue)).decode(),
                           "name": "second"})
     doc["textures"].append({"source": 1})
     doc["materials"].append({"pbrMetallicRoughness": {"baseColorTexture": {"index": 1}}})
@@ -290,10 +317,49 @@ def test_a_scan_with_several_textures_is_shown_without_them(tmp_path, caplog):
     doc["meshes"][0]["primitives"].append(prim)
     (tmp_path / "two.gltf").write_text(json.dumps(doc))
     m = load_mesh(tmp_path / "two.gltf")
-    assert m.texture_bytes is None and m.texture_path is None and "2 textures" in m.texture_note
-    assert len(m.faces) == 2 * len(F)  # the geometry is all there
-    assert scan_colors(m, tmp_path / "two.gltf").kind == "none"
-    # a texture placed by KHR_texture_transform, or on a second uv set: the uv it reads
+    assert m.texture_bytes is None and m.texture_path is None and len(m.textures) == 2
+    assert len(m.faces) == 2 * len(F) and m.face_texture.tolist() == [0] * len(F) + [1] * len(F)
+    got = colours(scan_colors(m, tmp_path / "two.gltf"), m)
+    np.testing.assert_allclose(got[:len(F)], np.tile([200 / 255, 0, 0], (len(F), 1)), atol=1e-5)
+    np.testing.assert_allclose(got[len(F):], np.tile([0, 0, 150 / 255], (len(F), 1)), atol=1e-5)
+
+
+def test_texture_atlas_filters_large_images_into_their_cells():
+    """Images larger than their cell are box-filtered into it; every face still reads its own
+    image, the borders do not bleed, and uv outside [0, 1] (a repeating texture) come back in."""
+    from sphear_core.registration.pipeline import texture_atlas
+    from sphear_core.render.shade import _sample_bilinear
+
+    colours = np.array([[0.9, 0.1, 0.1], [0.1, 0.8, 0.2], [0.2, 0.3, 0.9], [0.5, 0.5, 0.1]])
+    sizes = [(300, 500), (40, 40), (1, 1), (90, 30)]
+    images = [np.tile(np.asarray(c, np.float32), (h, w, 1)) for c, (h, w) in zip(colours, sizes, strict=True)]
+    uv = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0], [2.2, -0.7], [2.9, -0.1]])
+    face_uv = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 1], [1, 2, 3], [0, 1, 3], [2, 3, 0]])
+    face_texture = np.array([0, 1, 0, 2, 3, -1])
+    atlas, auv, afuv = texture_atlas(images, uv, face_uv, face_texture, (0.7, 0.6, 0.5), max_side=64)
+    assert atlas.shape == (42, 63, 3) and afuv.shape == (6, 3)  # 5 cells (4 images, the fill) in 3 x 2 of 21 px
+    want = np.vstack([colours[[0, 1, 0, 2, 3]], [0.7, 0.6, 0.5]])
+    for k in range(3):  # each corner, and the centroid, reads its face's colour
+        np.testing.assert_allclose(_sample_bilinear(atlas, auv[afuv[:, k]]), want, atol=1e-5)
+    np.testing.assert_allclose(_sample_bilinear(atlas, auv[afuv].mean(1)), want, atol=1e-5)
+    with pytest.raises(InputError, match="do not fit"):
+        texture_atlas(images, uv, face_uv, face_texture, (0.7, 0.6, 0.5), max_side=6)
+
+def test_gltf_texture_transform_and_a_second_uv_set_give_the_uv_the_texture_reads(tmp_path):
+    """A texture placed by KHR_texture_transform, or on a second uv set: the uv it reads."""
+    import base64
+    import json
+
+    import trimesh
+
+    from sphear_core.io.gltf import save_glb
+    from sphear_core.io.mesh import load_mesh
+    from sphear_core.io.png import encode_png
+
+    s = trimesh.creation.icosphere(subdivisions=1, radius=0.1)
+    V, F = np.asarray(s.vertices), np.asarray(s.faces)
+    save_glb(tmp_path / "one.glb", V, F, uv=np.random.default_rng(0).random((len(V), 2)),
+             base_color_png=encode_png(np.zeros((4, 4, 3), np.uint8)))
     uv0 = load_mesh(tmp_path / "one.glb").uv
     gl0 = np.stack([uv0[:, 0], 1.0 - uv0[:, 1]], 1)  # glTF's uv (origin top-left)
     uv1 = np.random.default_rng(1).random((len(V), 2)).astype(np.float32)
@@ -313,7 +379,7 @@ def test_a_scan_with_several_textures_is_shown_without_them(tmp_path, caplog):
         doc["materials"][0]["pbrMetallicRoughness"]["baseColorTexture"] = info
         (tmp_path / "moved.gltf").write_text(json.dumps(doc))
         m = load_mesh(tmp_path / "moved.gltf")
-        assert m.texture_note is None and m.texture_bytes is not None
+        assert m.textures is None and m.texture_bytes is not None
         np.testing.assert_allclose(m.uv, np.stack([want[:, 0], 1.0 - want[:, 1]], 1), atol=1e-6)
         if info.get("extensions", {}).get("KHR_texture_transform") is quarter:
             # as the extension says, its example reads the image's lower-left quadrant (uv origin bottom-left here)

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from sphear_core.errors import MeshError
-from sphear_core.io.mesh import MeshData, atomic_write_bytes, check_mesh_arrays, several_textures_note
+from sphear_core.io.mesh import MeshData, atomic_write_bytes, check_mesh_arrays
 
 __all__ = ["load_gltf", "save_glb", "GltfBuilder", "GltfReader", "GltfSkin", "vertex_normals",
            "split_uv_seams"]
@@ -294,7 +294,7 @@ def load_gltf(path) -> MeshData:
     """
     path = Path(path)
     reader = GltfReader(path)
-    verts, faces, uvs, normals, colors = [], [], [], [], []
+    verts, faces, uvs, normals, colors, face_image = [], [], [], [], [], []
     images: dict[int, object] = {}  # base-colour image index -> a material showing it
     base = 0
     for mesh_index, world in reader.scene_meshes():
@@ -342,6 +342,7 @@ def load_gltf(path) -> MeshData:
             image = reader._base_color_image(prim.get("material"))[0]
             if image is not None:
                 images.setdefault(image, prim.get("material"))
+            face_image.append(np.full(len(tri), -1 if image is None else image, np.int64))
     if not faces or base == 0:
         raise _fail(path, "mesh has no faces (no triangle primitives in the scene)")
     vertices = np.concatenate(verts)
@@ -357,17 +358,25 @@ def load_gltf(path) -> MeshData:
         col = np.concatenate([c if c is not None else np.ones((len(v), 4)) for c, v in zip(colors, verts, strict=True)])
         if all(c is None or np.all(c[:, 3] == 1.0) for c in colors):
             col = col[:, :3]
-    texture = texture_bytes = note = None
+    texture = texture_bytes = textures = face_texture = None
     if len(images) == 1:
         (material,) = images.values()
         texture = reader.texture_path(material)
         texture_bytes = _embedded_texture(reader, material, f"materials[{material}]")
-    elif images:
-        entries = {i: reader._item("images", i) for i in sorted(images)}
-        names = [e.get("name") or e.get("uri", f"images[{i}]") for i, e in entries.items()]
-        note = several_textures_note(path, [n if not n.startswith("data:") else "a data URI" for n in names])
-    return check_mesh_arrays(path, vertices, all_faces, uv=uv, face_uv=face_uv, normals=nrm,
-                             vertex_colors=col, texture_path=texture, texture_bytes=texture_bytes, texture_note=note)
+    elif images and uv is not None:  # the primitives show several images: each face its own
+        order = sorted(images)
+        textures = []
+        for i in order:
+            m = images[i]
+            found = reader.texture_path(m)
+            found = _embedded_texture(reader, m, f"materials[{m}]") if found is None else found
+            textures.append(found)  # None: an embedded image the file breaks (logged)
+        code = np.full(max(order) + 2, -1, np.int64)
+        code[order] = np.arange(len(order))
+        face_texture = code[np.concatenate(face_image)]  # -1 (no image) stays -1
+    return check_mesh_arrays(path, vertices, all_faces, uv=uv, face_uv=face_uv, normals=nrm, vertex_colors=col,
+                             texture_path=texture, texture_bytes=texture_bytes, textures=textures,
+                             face_texture=face_texture)
 
 
 def _base_color_uv(reader: GltfReader, material_index):

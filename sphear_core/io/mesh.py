@@ -49,7 +49,11 @@ class MeshData:
     texture_path: the base-colour image the file refers to (not checked to exist), or None.
     texture_bytes: the encoded base-colour image (PNG, JPEG, ...) the file embeds (a GLB's buffer
         view, a data URI), or None.
-    texture_note: why a texture the file has is not given (its faces use several), or None.
+    textures: the base-colour images of a mesh whose faces use several (each a Path, not checked
+        to exist, the encoded bytes of an embedded image, or None for an embedded one the file
+        breaks), or None; ``texture_path`` and ``texture_bytes`` are then None.
+    face_texture: (F,) int32 index of each face's image in ``textures`` (-1: none), or None (given
+        iff ``textures`` is).
     """
 
     vertices: np.ndarray
@@ -60,7 +64,8 @@ class MeshData:
     vertex_colors: np.ndarray | None = None
     texture_path: Path | None = None
     texture_bytes: bytes | None = None
-    texture_note: str | None = None
+    textures: tuple | None = None
+    face_texture: np.ndarray | None = None
 
 
 # --------------------------------------------------------------------------------------------
@@ -72,7 +77,8 @@ def _fail(path, msg: str) -> MeshError:
 
 
 def check_mesh_arrays(path, vertices, faces, *, uv=None, face_uv=None, normals=None,
-                      vertex_colors=None, texture_path=None, texture_bytes=None, texture_note=None) -> MeshData:
+                      vertex_colors=None, texture_path=None, texture_bytes=None, textures=None,
+                      face_texture=None) -> MeshData:
     """Validate and convert raw arrays into a MeshData; every error names ``path``.
 
     Used by the readers (on what they parsed) and the writers (on what they are given).
@@ -126,15 +132,21 @@ def check_mesh_arrays(path, vertices, faces, *, uv=None, face_uv=None, normals=N
         if not np.isfinite(c).all():
             raise _fail(path, "vertex_colors contain NaN or inf")
     tex = None if texture_path is None else Path(texture_path)
-    return MeshData(v, f, t, ft, n, c, tex, None if texture_bytes is None else bytes(texture_bytes), texture_note)
-
-
-def several_textures_note(path, names: list[str]) -> str:
-    """The note (also logged) for a mesh whose faces use several base-colour textures."""
-    note = (f"its faces use {len(names)} textures ({', '.join(names[:3])}{', ...' if len(names) > 3 else ''}); "
-            "only one texture per scan is read")
-    log.warning("%s: texture left out: %s", path, note)
-    return note
+    texs = fx = None
+    if textures is not None or face_texture is not None:
+        if textures is None or face_texture is None or t is None:
+            raise _fail(path, "textures, face_texture and uv go together")
+        if tex is not None or texture_bytes is not None:
+            raise _fail(path, "give texture_path / texture_bytes or textures, not both")
+        texs = tuple(None if x is None else bytes(x) if isinstance(x, (bytes, bytearray, memoryview)) else Path(x)
+                     for x in textures)
+        fx = np.asarray(face_texture)
+        if fx.shape != (f.shape[0],) or not np.issubdtype(fx.dtype, np.integer):
+            raise _fail(path, f"face_texture must be ({f.shape[0]},) integers, got {fx.shape} {fx.dtype}")
+        if fx.size and (fx.min() < -1 or fx.max() >= len(texs)):
+            raise _fail(path, f"face_texture must be in [-1, {len(texs)})")
+        fx = fx.astype(np.int32)
+    return MeshData(v, f, t, ft, n, c, tex, None if texture_bytes is None else bytes(texture_bytes), texs, fx)
 
 
 def _indices(path, x, name: str, upper: int) -> np.ndarray:
@@ -270,7 +282,8 @@ def _read_mtl(path: Path) -> dict[str, tuple[Path, tuple[float, float], tuple[fl
 @dataclass
 class _ObjTables:
     """What an OBJ parser read: vertex rows, uv, normals and triangles (faces fanned), each face's
-    corner indices into them (0-based), the material libraries and the materials faces used."""
+    corner indices into them (0-based), the material libraries, and each triangle's material
+    (an index into ``materials``, whose names may include None: no usemtl in force)."""
 
     verts: np.ndarray  # (V, 3|4|6|7)
     uvs: np.ndarray  # (Vt, 2)
@@ -281,7 +294,8 @@ class _ObjTables:
     any_t: bool
     any_n: bool
     mtllibs: list
-    face_materials: set
+    materials: list
+    face_material: np.ndarray  # (F,) int
 
 
 def _load_obj(path: Path) -> MeshData:
@@ -293,12 +307,14 @@ def _load_obj(path: Path) -> MeshData:
 
 
 _OBJ_LINE = re.compile(rb"^[ \t]*(v|vt|vn|f|usemtl|mtllib)[ \t]+([^\r\n#]*)", re.M)  # (key, rest) per line
+_OBJ_USEMTL = re.compile(rb"^[ \t]*usemtl[ \t]+[^\r\n#]*", re.M)  # the same lines as _OBJ_LINE's, by key
+_OBJ_FACE = re.compile(rb"^[ \t]*f[ \t]+[^\r\n#]*", re.M)
 
 
 def _parse_obj_bulk(path: Path, data: bytes) -> _ObjTables | None:
     """The common OBJ, parsed with one whole-file regular expression and NumPy: every 'v' line of
     one width, 'vt' of 2 or 3 numbers, 'vn' of 3, triangles only, every corner in one format
-    with positive indices, at most one material name. None when the file is anything else."""
+    with positive indices. None when the file is anything else."""
     if b"\\\n" in data or b"\\\r\n" in data or b"\0" in data:  # line continuations; NUL would end the parse
         return None
     by_key: dict[bytes, list[bytes]] = {}
@@ -343,13 +359,20 @@ def _parse_obj_bulk(path: Path, data: bytes) -> _ObjTables | None:
     idx = idx.reshape(len(faces), 3, fields) - 1
     t = idx[:, :, 1] if slashes >= 1 and not double else None
     n = idx[:, :, fields - 1] if slashes == 2 else None
-    materials = {b" ".join(m.split()) for m in of(b"usemtl")}
-    if len(materials) > 1:
-        return None
+    uses = [b" ".join(m.split()).decode("utf-8", "replace") for m in of(b"usemtl")]
+    if len(set(uses)) <= 1:  # one material (or none) for every face
+        materials, face_material = [uses[0] if uses else None], np.zeros(len(faces), np.int64)
+    else:  # the usemtl in force at each face: by the lines' positions in the file
+        marks = np.fromiter((m.start() for m in _OBJ_USEMTL.finditer(data)), np.int64)
+        starts = np.fromiter((m.start() for m in _OBJ_FACE.finditer(data)), np.int64)
+        if len(marks) != len(uses) or len(starts) != len(faces):
+            return None
+        materials = [None, *dict.fromkeys(uses)]
+        code = np.array([0] + [materials.index(u) for u in uses], np.int64)
+        face_material = code[np.searchsorted(marks, starts)]  # 0 before the first usemtl
     libs = [m.decode("utf-8", "replace").strip() for m in of(b"mtllib")]
     return _ObjTables(verts, uvs[:, :2], normals, idx[:, :, 0], t, n, t is not None, n is not None,
-                      [lib for rest in libs for lib in _mtllib_paths(path, rest)],
-                      {m.decode("utf-8", "replace") for m in materials} or {None})
+                      [lib for rest in libs for lib in _mtllib_paths(path, rest)], materials, face_material)
 
 
 def _mtllib_paths(path: Path, rest: str) -> list[Path]:
@@ -374,7 +397,8 @@ def _parse_obj_lines(path: Path, data: bytes) -> _ObjTables:
     first = True
     mtllibs: list[Path] = []
     material = None  # the usemtl in force
-    face_materials: set = set()
+    materials: dict = {None: 0}
+    poly_material: list[int] = []
     for lineno, line in enumerate(text.splitlines(), 1):
         parts = line.split("#", 1)[0].split()
         if not parts:
@@ -408,7 +432,7 @@ def _parse_obj_lines(path: Path, data: bytes) -> _ObjTables:
                 polys_v.append(pv)
                 polys_t.append(pt)
                 polys_n.append(pn)
-                face_materials.add(material)
+                poly_material.append(materials.setdefault(material, len(materials)))
             elif key == "mtllib":
                 mtllibs.extend(_mtllib_paths(path, line.split("#", 1)[0].strip()[len("mtllib"):].strip()))
             elif key == "usemtl":
@@ -432,7 +456,8 @@ def _parse_obj_lines(path: Path, data: bytes) -> _ObjTables:
     return _ObjTables(np.asarray(verts, np.float64).reshape(len(verts), -1 if verts else 3),
                       np.asarray(uvs, np.float64).reshape(-1, 2), np.asarray(normals, np.float64).reshape(-1, 3),
                       fan(polys_v), fan(polys_t) if all_t else None, fan(polys_n) if all_n else None,
-                      any_t, any_n, mtllibs, face_materials)
+                      any_t, any_n, mtllibs, list(materials),
+                      np.repeat(np.asarray(poly_material, np.int64), [len(p) - 2 for p in polys_v]))
 
 
 def _obj_mesh(path: Path, t: _ObjTables) -> MeshData:
@@ -453,23 +478,31 @@ def _obj_mesh(path: Path, t: _ObjTables) -> MeshData:
     for lib in t.mtllibs:
         for name, tex in _read_mtl(lib).items():
             maps.setdefault(name, tex)  # the first library to define a material wins
-    named = t.face_materials - {None}
-    if named:
-        found = sorted({maps[m] for m in named if m in maps})
-    else:
-        found = list(maps.values())[:1]  # no usemtl: the library's first texture
-    texture = found[0][0] if len(found) == 1 else None
-    note = None
-    if len({f[0] for f in found}) > 1:
-        note = several_textures_note(path, sorted({f[0].name for f in found}))
-    elif len(found) > 1:  # one image under several -o / -s
-        note = f"its faces map {found[0][0].name} with {len(found)} different -o / -s options; only one is read"
-        log.warning("%s: texture left out: %s", path, note)
-    elif texture is not None and uv is not None and found[0][1:] != ((0.0, 0.0), (1.0, 1.0)):
-        (ou, ov), (su, sv) = found[0][1:]
-        uv = uv * (su, sv) + (ou, ov)  # map_Kd -s scales the texture coordinates, -o then offsets them
-    return check_mesh_arrays(path, vertices, t.faces, uv=uv, face_uv=face_uv, normals=vn,
-                             vertex_colors=colors, texture_path=texture, texture_note=note)
+    used = np.unique(t.face_material)
+    if any(t.materials[i] is not None for i in used):  # per material; faces under no usemtl have none
+        key_of = [None if m is None else maps.get(m) for m in t.materials]
+    else:  # no usemtl: the library's first texture
+        key_of = [next(iter(maps.values()), None)] * len(t.materials)
+    found = sorted({key_of[i] for i in used} - {None})
+    texture = textures = face_texture = None
+    if len(found) == 1:
+        texture = found[0][0]
+        if uv is not None and found[0][1:] != ((0.0, 0.0), (1.0, 1.0)):
+            (ou, ov), (su, sv) = found[0][1:]
+            uv = uv * (su, sv) + (ou, ov)  # map_Kd -s scales the texture coordinates, -o then offsets them
+    elif found and uv is not None:  # several images, or one under several -o / -s: per face
+        images = sorted({f[0] for f in found})
+        code = np.array([-1 if k is None else images.index(k[0]) for k in key_of], np.int64)
+        face_texture = code[t.face_material]
+        offset = np.array([(0.0, 0.0) if k is None else k[1] for k in key_of])[t.face_material]
+        scale = np.array([(1.0, 1.0) if k is None else k[2] for k in key_of])[t.face_material]
+        if np.any(offset != 0.0) or np.any(scale != 1.0):  # the uv of each face corner, moved as its material says
+            uv = (uv[face_uv] * scale[:, None] + offset[:, None]).reshape(-1, 2)
+            face_uv = np.arange(len(uv)).reshape(-1, 3)
+        textures = tuple(images)
+        log.info("%s: its faces use %d texture images (%s)", path, len(images), ", ".join(i.name for i in images))
+    return check_mesh_arrays(path, vertices, t.faces, uv=uv, face_uv=face_uv, normals=vn, vertex_colors=colors,
+                             texture_path=texture, textures=textures, face_texture=face_texture)
 
 
 def _corner_normals_to_vertices(num_vertices: int, faces, face_n, normals, path) -> np.ndarray | None:

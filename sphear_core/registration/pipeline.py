@@ -99,22 +99,12 @@ class ScanColors:
         check_shape(fuv, f"{name}: face_uv", (n_faces, 3))
         if fuv.size and (fuv.min() < 0 or fuv.max() >= len(uv)):
             raise InputError(f"{name}: face_uv indices outside [0, {len(uv)})")
-        t = np.asarray(self.texture)
-        if t.ndim == 2:
-            t = t[..., None]
-        check_shape(t, f"{name}: texture", (None, None, None))
-        if t.shape[2] in (1, 2):  # grey, grey + alpha
-            t = t[..., :1].repeat(3, axis=2)
-        t = t[..., :3]  # alpha is not shown
+        shape = np.shape(self.texture)
+        t = _fit_texture(self.texture, TEXTURE_MAX_SIDE, f"{name}: texture")
         source = self.source
-        if max(t.shape[:2]) > TEXTURE_MAX_SIDE:
-            if t.dtype != np.uint8 and t.size and not (t.min() >= 0.0 and t.max() <= 1.0):  # NaN fails too
-                _unit_rgb(t, f"{name}: texture")  # raises, naming the fault (the filter would hide it)
-            small = _shrink_texture(t, TEXTURE_MAX_SIDE)
-            source += f" ({t.shape[1]}x{t.shape[0]} filtered to {small.shape[1]}x{small.shape[0]} for the renders)"
-            t = small / np.float32(255.0) if t.dtype == np.uint8 else small
-        return ScanColors(uv=uv, face_uv=fuv.astype(np.int64), texture=_unit_rgb(t, f"{name}: texture"),
-                          source=source)
+        if t.shape[:2] != shape[:2]:
+            source += f" ({shape[1]}x{shape[0]} filtered to {t.shape[1]}x{t.shape[0]} for the renders)"
+        return ScanColors(uv=uv, face_uv=fuv.astype(np.int64), texture=t, source=source)
 
     def subset(self, used: np.ndarray, kept_faces: np.ndarray) -> "ScanColors":
         """The colours of a scan reduced to vertices ``used`` (old ids, in new order) and faces ``kept_faces``."""
@@ -145,6 +135,25 @@ def _unit_rgb(c: np.ndarray, what: str) -> np.ndarray:
     if c.size and (c.min() < 0.0 or c.max() > 1.0):
         raise InputError(f"{what} must be in [0, 1] (or uint8), got [{c.min():.3g}, {c.max():.3g}]")
     return c
+
+
+def _fit_texture(texture, max_side: int, what: str) -> np.ndarray:
+    """A texture (H, W[, C]) of any channel count as RGB float in [0, 1] (grey repeated, alpha
+    dropped: it is not shown), box-filtered down (:func:`_shrink_texture`) when a side exceeds
+    ``max_side``; raises InputError naming ``what``."""
+    t = np.asarray(texture)
+    if t.ndim == 2:
+        t = t[..., None]
+    check_shape(t, what, (None, None, None))
+    if t.shape[2] in (1, 2):  # grey, grey + alpha
+        t = t[..., :1].repeat(3, axis=2)
+    t = t[..., :3]
+    if max(t.shape[:2]) > max_side:
+        if t.dtype != np.uint8 and t.size and not (t.min() >= 0.0 and t.max() <= 1.0):  # NaN fails too
+            _unit_rgb(t, what)  # raises, naming the fault (the filter would hide it)
+        small = _shrink_texture(t, max_side)
+        t = small / np.float32(255.0) if t.dtype == np.uint8 else small
+    return _unit_rgb(t, what)
 
 
 def _shrink_texture(t: np.ndarray, max_side: int) -> np.ndarray:
@@ -798,30 +807,103 @@ def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int
 def scan_colors(mesh, path) -> ScanColors | None:
     """The colour a loaded scan (:class:`~sphear_core.io.mesh.MeshData` from ``path``) carries: its
     vertex colours, or its base-colour texture (embedded in the file, as a GLB's, or read from
-    disk); None when it has neither. A texture that is missing or unreadable is logged and left
-    out (the geometry still registers); the returned colours' ``source`` says why."""
-    from sphear_core.io.image import decode_image, read_image
-
+    disk; several, as a photogrammetry scan's, are packed into one by :func:`texture_atlas`); None
+    when it has neither. A texture that is missing or unreadable is logged and left out (the
+    geometry still registers; with several, its faces show the renders' skin tone); the returned
+    colours' ``source`` says why."""
     if mesh.vertex_colors is not None:
         return ScanColors(vertex_colors=mesh.vertex_colors, source=f"vertex colours of {Path(path).name}")
-    if mesh.texture_note is not None and mesh.texture_path is None and mesh.texture_bytes is None:
-        return ScanColors(source=f"none: {mesh.texture_note}")
-    if mesh.uv is None or (mesh.texture_path is None and mesh.texture_bytes is None):
+    if mesh.uv is None:
         return None
+    if mesh.textures is not None:
+        return _atlas_colors(mesh, path)
+    if mesh.texture_path is None and mesh.texture_bytes is None:
+        return None
+    image, what, error = _read_texture(mesh.texture_bytes if mesh.texture_path is None else mesh.texture_path, path)
+    if image is None:
+        return ScanColors(source=f"none: {what} unreadable ({error})")
+    return ScanColors(uv=mesh.uv, face_uv=mesh.face_uv, texture=image, source=what)
+
+
+def _read_texture(source, path) -> tuple[np.ndarray | None, str, str | None]:
+    """(image or None, what it is, why it is not read) for a texture ``source`` of the scan
+    ``path``: a Path (relative: to the scan's folder), embedded bytes, or None (a broken embedded image)."""
+    from sphear_core.io.image import decode_image, read_image
+
     what = f"texture embedded in {Path(path).name}"
     try:
-        if mesh.texture_bytes is not None:
-            image = decode_image(mesh.texture_bytes, f"{path}: embedded texture")
-        else:
-            tex_path = Path(mesh.texture_path)
-            if not tex_path.is_absolute():
-                tex_path = Path(path).parent / tex_path
-            what = f"texture {tex_path.name}"
-            image = read_image(tex_path)
+        if source is None:
+            raise InputError("the file's embedded image is broken")
+        if isinstance(source, bytes):
+            return decode_image(source, f"{path}: embedded texture"), what, None
+        tex_path = Path(source) if Path(source).is_absolute() else Path(path).parent / source
+        what = f"texture {tex_path.name}"
+        return read_image(tex_path), what, None
     except (OSError, InputError) as e:
         log.warning("%s: texture left out of the landmark renders: %s", path, e)
-        return ScanColors(source=f"none: {what} unreadable ({e})")
-    return ScanColors(uv=mesh.uv, face_uv=mesh.face_uv, texture=image, source=what)
+        return None, what, str(e)
+
+
+def _atlas_colors(mesh, path) -> ScanColors:
+    """:func:`scan_colors` for a scan whose faces use several textures: one atlas of them all."""
+    from sphear_core.landmarks.multiview import SKIN_RGB
+
+    read = [_read_texture(src, path) for src in mesh.textures]
+    names = [what.removeprefix("texture ") for _, what, _ in read]
+    if all(image is None for image, _, _ in read):
+        return ScanColors(source=f"none: its {len(read)} textures are unreadable ({read[0][2]}, ...)")
+    texture, uv, face_uv = texture_atlas([image for image, _, _ in read], mesh.uv, mesh.face_uv,
+                                         mesh.face_texture, SKIN_RGB)
+    source = (f"{len(read)} textures ({', '.join(names[:3])}{', ...' if len(names) > 3 else ''}) "
+              f"packed into one {texture.shape[1]}x{texture.shape[0]} image")
+    bad = [n for n, (image, _, _) in zip(names, read, strict=True) if image is None]
+    if bad:
+        source += f"; {', '.join(bad)} unreadable, its faces in skin tone"
+    return ScanColors(uv=uv, face_uv=face_uv, texture=texture, source=source)
+
+
+def texture_atlas(images, uv, face_uv, face_texture, fill_rgb, *, max_side: int = TEXTURE_MAX_SIDE, pad: int = 2):
+    """Pack the textures of a mesh whose faces use several into one image, for the renders.
+
+    ``images``: list of (H, W, C) images (uint8 or float in [0, 1]; grey, RGB or RGBA), None where
+    one could not be read; ``uv`` (Vt, 2) (origin bottom-left), ``face_uv`` (F, 3) and
+    ``face_texture`` (F,) (the index of each face's image, -1 for none). Each image is box-filtered
+    by a whole factor into a cell of a square grid no larger than ``max_side``, its border repeated
+    ``pad`` pixels out so filtering does not bleed between cells; faces without a readable image
+    map to a cell of ``fill_rgb``. A face's uv are shifted by whole units to start in [0, 1) (a
+    repeating texture) and clamped to it. Returns (atlas (H, W, 3) float32, uv (3F, 2), face_uv (F, 3))."""
+    face_texture = np.asarray(face_texture, np.int64)
+    n = sum(image is not None for image in images) + 1  # and the fill cell
+    cols = int(np.ceil(np.sqrt(n)))
+    rows = -(-n // cols)
+    largest = max([max(np.shape(image)[:2]) for image in images if image is not None] + [1])
+    cell = min(max_side // cols, largest + 2 * pad)  # no larger than the images need
+    inner = cell - 2 * pad
+    if inner < 1:
+        raise InputError(f"{len(images)} textures do not fit one {max_side}-pixel atlas")
+    tiles = [(k, np.asarray(image).shape[:2], _fit_texture(image, inner, f"texture {k}").astype(np.float32))
+             for k, image in enumerate(images) if image is not None]
+    atlas = np.empty((rows * cell, cols * cell, 3), np.float32)
+    atlas[:] = np.asarray(fill_rgb, np.float32)
+    place = np.zeros((len(images) + 1, 4))  # per image (and -1: the fill): x0, y0 (pixels), width, height
+    for slot, (k, (h, w), small) in enumerate(tiles):
+        factor = -(-max(h, w) // inner)
+        y0, x0 = (slot // cols) * cell + pad, (slot % cols) * cell + pad
+        hs, ws = small.shape[:2]
+        atlas[y0 - pad:y0 + hs + pad, x0 - pad:x0 + ws + pad] = np.pad(small, ((pad, pad), (pad, pad), (0, 0)), mode="edge")
+        place[k] = (x0, y0, w / factor, h / factor)  # the source image's own extent (the filter pads it)
+    y0, x0 = ((n - 1) // cols) * cell + pad, ((n - 1) % cols) * cell + pad
+    place[-1] = (x0 + 0.5, y0 + 0.5, 0.0, 0.0)  # every uv of an untextured face: the fill cell's first pixel
+    readable = np.zeros(len(images) + 1, bool)
+    readable[[k for k, _, _ in tiles]] = True
+    which = np.where(readable[face_texture], face_texture, -1)
+    c = np.asarray(uv, np.float64)[np.asarray(face_uv)]  # (F, 3, 2)
+    c = np.clip(c - np.floor(c.min(axis=1, keepdims=True)), 0.0, 1.0)
+    x = place[which, 0][:, None] + c[..., 0] * place[which, 2][:, None]
+    y = place[which, 1][:, None] + (1.0 - c[..., 1]) * place[which, 3][:, None]
+    H, W = atlas.shape[:2]
+    out = np.stack([x / W, 1.0 - y / H], axis=-1).reshape(-1, 2)
+    return atlas, out, np.arange(len(out)).reshape(-1, 3)
 
 
 def register_file(scan_path, out_dir, *, use_colors: bool = False, **kw) -> Registration:
