@@ -845,18 +845,28 @@ def _read_texture(source, path) -> tuple[np.ndarray | None, str, str | None]:
 
 
 def _atlas_colors(mesh, path) -> ScanColors:
-    """:func:`scan_colors` for a scan whose faces use several textures: one atlas of them all."""
+    """:func:`scan_colors` for a scan whose faces use several textures: one atlas of them all,
+    each image read only when its cell is filled (a photogrammetry export's 8K pages do not all
+    sit in memory at once)."""
     from sphear_core.landmarks.multiview import SKIN_RGB
 
-    read = [_read_texture(src, path) for src in mesh.textures]
-    names = [what.removeprefix("texture ") for _, what, _ in read]
-    if all(image is None for image, _, _ in read):
-        return ScanColors(source=f"none: its {len(read)} textures are unreadable ({read[0][2]}, ...)")
-    texture, uv, face_uv = texture_atlas([image for image, _, _ in read], mesh.uv, mesh.face_uv,
+    names, errors = [], []
+
+    def reader(src):
+        def read():
+            image, what, error = _read_texture(src, path)
+            names.append(what.removeprefix("texture "))
+            errors.append(error)
+            return image
+        return read
+
+    texture, uv, face_uv = texture_atlas([reader(src) for src in mesh.textures], mesh.uv, mesh.face_uv,
                                          mesh.face_texture, SKIN_RGB)
-    source = (f"{len(read)} textures ({', '.join(names[:3])}{', ...' if len(names) > 3 else ''}) "
+    if all(e is not None for e in errors):
+        return ScanColors(source=f"none: its {len(errors)} textures are unreadable ({errors[0]}, ...)")
+    source = (f"{len(names)} textures ({', '.join(names[:3])}{', ...' if len(names) > 3 else ''}) "
               f"packed into one {texture.shape[1]}x{texture.shape[0]} image")
-    bad = [n for n, (image, _, _) in zip(names, read, strict=True) if image is None]
+    bad = [n for n, e in zip(names, errors, strict=True) if e is not None]
     if bad:
         source += f"; {', '.join(bad)} unreadable, its faces in skin tone"
     return ScanColors(uv=uv, face_uv=face_uv, texture=texture, source=source)
@@ -865,38 +875,42 @@ def _atlas_colors(mesh, path) -> ScanColors:
 def texture_atlas(images, uv, face_uv, face_texture, fill_rgb, *, max_side: int = TEXTURE_MAX_SIDE, pad: int = 2):
     """Pack the textures of a mesh whose faces use several into one image, for the renders.
 
-    ``images``: list of (H, W, C) images (uint8 or float in [0, 1]; grey, RGB or RGBA), None where
-    one could not be read; ``uv`` (Vt, 2) (origin bottom-left), ``face_uv`` (F, 3) and
-    ``face_texture`` (F,) (the index of each face's image, -1 for none). Each image is box-filtered
-    by a whole factor into a cell of a square grid no larger than ``max_side``, its border repeated
-    ``pad`` pixels out so filtering does not bleed between cells; faces without a readable image
-    map to a cell of ``fill_rgb``. A face's uv are shifted by whole units to start in [0, 1) (a
-    repeating texture) and clamped to it. Returns (atlas (H, W, 3) float32, uv (3F, 2), face_uv (F, 3))."""
+    ``images``: a sequence of (H, W, C) images (uint8 or float in [0, 1]; grey, RGB or RGBA), None
+    where one could not be read, or zero-argument callables returning one (each called once, when
+    its cell is filled, so only one full-size image is held at a time); ``uv`` (Vt, 2) (origin
+    bottom-left), ``face_uv`` (F, 3) and ``face_texture`` (F,) (the index of each face's image, -1
+    for none). Each image is box-filtered by a whole factor into a cell of a square grid no larger
+    than ``max_side`` (and no larger than the images need), its border repeated ``pad`` pixels
+    out so filtering does not bleed between cells; faces without a readable image map to a cell
+    of ``fill_rgb``. A face's uv are shifted by whole units to start in [0, 1) (a repeating
+    texture) and clamped to it. Returns (atlas (H, W, 3) float32, uv (3F, 2), face_uv (F, 3))."""
     face_texture = np.asarray(face_texture, np.int64)
-    n = sum(image is not None for image in images) + 1  # and the fill cell
+    n = len(images) + 1  # and the fill cell, last
     cols = int(np.ceil(np.sqrt(n)))
     rows = -(-n // cols)
-    largest = max([max(np.shape(image)[:2]) for image in images if image is not None] + [1])
-    cell = min(max_side // cols, largest + 2 * pad)  # no larger than the images need
-    inner = cell - 2 * pad
+    inner = max_side // cols - 2 * pad
     if inner < 1:
         raise InputError(f"{len(images)} textures do not fit one {max_side}-pixel atlas")
-    tiles = [(k, np.asarray(image).shape[:2], _fit_texture(image, inner, f"texture {k}").astype(np.float32))
-             for k, image in enumerate(images) if image is not None]
+    tiles = {}  # image index -> (its filtered pixels, the source image's extent in them: width, height)
+    for k, item in enumerate(images):
+        image = item() if callable(item) else item
+        if image is not None:
+            h, w = np.shape(image)[:2]
+            factor = -(-max(h, w) // inner)
+            tiles[k] = (_fit_texture(image, inner, f"texture {k}").astype(np.float32), w / factor, h / factor)
+            del image
+    cell = max([max(t.shape[:2]) for t, _, _ in tiles.values()] + [1]) + 2 * pad  # no larger than needed
     atlas = np.empty((rows * cell, cols * cell, 3), np.float32)
     atlas[:] = np.asarray(fill_rgb, np.float32)
-    place = np.zeros((len(images) + 1, 4))  # per image (and -1: the fill): x0, y0 (pixels), width, height
-    for slot, (k, (h, w), small) in enumerate(tiles):
-        factor = -(-max(h, w) // inner)
-        y0, x0 = (slot // cols) * cell + pad, (slot % cols) * cell + pad
+    place = np.zeros((n, 4))  # per image (the last: the fill): x0, y0 (pixels), width, height
+    for k, (small, w, h) in tiles.items():
+        y0, x0 = (k // cols) * cell + pad, (k % cols) * cell + pad
         hs, ws = small.shape[:2]
         atlas[y0 - pad:y0 + hs + pad, x0 - pad:x0 + ws + pad] = np.pad(small, ((pad, pad), (pad, pad), (0, 0)), mode="edge")
-        place[k] = (x0, y0, w / factor, h / factor)  # the source image's own extent (the filter pads it)
+        place[k] = (x0, y0, w, h)  # the source image's own extent (the filter pads it to whole blocks)
     y0, x0 = ((n - 1) // cols) * cell + pad, ((n - 1) % cols) * cell + pad
     place[-1] = (x0 + 0.5, y0 + 0.5, 0.0, 0.0)  # every uv of an untextured face: the fill cell's first pixel
-    readable = np.zeros(len(images) + 1, bool)
-    readable[[k for k, _, _ in tiles]] = True
-    which = np.where(readable[face_texture], face_texture, -1)
+    which = np.where(np.isin(face_texture, list(tiles)), face_texture, -1)
     c = np.asarray(uv, np.float64)[np.asarray(face_uv)]  # (F, 3, 2)
     c = np.clip(c - np.floor(c.min(axis=1, keepdims=True)), 0.0, 1.0)
     x = place[which, 0][:, None] + c[..., 0] * place[which, 2][:, None]
