@@ -433,13 +433,18 @@ def test_nricp_refinement_covers_a_dent_the_closest_points_alone_span(template):
     sim = Similarity(1.0, np.eye(3), np.zeros(3))
     gap = {}
     for cover in (False, True):
-        out = refine_nricp(template, ids, rest, scan, G, sim, cover=cover)
-        gap[cover] = ExactSurfaceProjector(out, outer_F).project(scan[bump > 0.3])[3].mean()
-    assert gap[True] < 0.7 * gap[False], gap  # 1.9 -> 1.1 mm
-    assert gap[True] < 1.5e-3, gap
+        for stiffness in ((30.0, 1.0), None):  # the schedule before stop 19, and the default
+            kw = {} if stiffness is None else {"stiffness": stiffness}
+            out = refine_nricp(template, ids, rest, scan, G, sim, cover=cover, **kw)
+            gap[cover, stiffness] = ExactSurfaceProjector(out, outer_F).project(scan[bump > 0.3])[3].mean()
+    soft = (30.0, 1.0)
+    assert gap[True, soft] < 0.7 * gap[False, soft], gap  # 1.9 -> 1.1 mm
+    assert gap[True, soft] < 1.5e-3, gap
+    # the default's stiffer end follows the dent less, and the term still helps: 2.2 -> 1.7 mm
+    assert gap[True, None] < 0.85 * gap[False, None] and gap[True, None] < 2e-3, gap
     # the term's scan points are a random subset: 16 of them over the whole head miss the dent
     out = refine_nricp(template, ids, rest, scan, G, sim, cover=True, cover_points=16)
-    assert ExactSurfaceProjector(out, outer_F).project(scan[bump > 0.3])[3].mean() > 0.9 * gap[False], gap
+    assert ExactSurfaceProjector(out, outer_F).project(scan[bump > 0.3])[3].mean() > 0.9 * gap[False, None], gap
     with pytest.raises(InputError, match="cover_points must be at least 1"):
         refine_nricp(template, ids, rest, scan, G, sim, cover=True, cover_points=0)
 

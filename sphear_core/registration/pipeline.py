@@ -30,7 +30,13 @@ from sphear_core.registration.projection import PROJECT_MODES, project_onto_scan
 log = logging.getLogger(__name__)
 
 MIN_LANDMARKS = 100  # of the 468 skin landmarks
-REFINE_ITERATIONS = 12  # non-rigid ICP rounds after the embedding (register's default; see refine_nricp)
+# The non-rigid ICP after the embedding (register's default; see refine_nricp): its rounds and its
+# stiffness, decaying from the first value to the second. Until stop 19: 12 rounds, 30 -> 1. Chosen
+# on the 10 MakeHuman expression targets with noise and holes (face correspondence from the saved SR
+# results 5.000 -> 4.701 mm, lower on 9 of 10) and validated on the 30 ICT targets, on which nothing
+# had been tuned (docs/registration.md, benchmarks/results/registration/icp_schedule/).
+REFINE_ITERATIONS = 20
+REFINE_STIFFNESS = (30.0, 10.0)
 COVER_POINTS = 65536  # scan points at most that the ICP's coverage term looks at (refine_nricp)
 TEXTURE_MAX_SIDE = 2048  # larger scan textures are box-filtered down for the landmark renders (512 px views)
 MAX_TRAIN_FACES = 2_000_000  # larger scans are subsampled to a point set for training
@@ -763,14 +769,14 @@ def _check_refine_iterations(n) -> None:
         raise InputError(f"refine_iterations must be an integer >= 0, got {n!r}")
 
 
-def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int = 12,
-                 cover: bool = True, cover_points: int | None = None) -> np.ndarray:
+def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int = REFINE_ITERATIONS,
+                 stiffness=REFINE_STIFFNESS, cover: bool = True, cover_points: int | None = None) -> np.ndarray:
     """Non-rigid ICP of a registration ``R`` (template vertices in scan coordinates) onto the scan.
 
     In the template frame (``sim``: scan -> template), the outer skin ``outer_ids`` is pulled to
     its closest scan points, not to faces on a hole's border, against the template's own shape
     as the smoothness prior (:func:`sphear_core.registration.nricp.nricp_deform`, the stiffness
-    decaying 30 -> 1); scan points the skin does not reach (1-10 mm off, not on a hole's border)
+    decaying from ``stiffness[0]`` to ``stiffness[1]``, default :data:`REFINE_STIFFNESS`); scan points the skin does not reach (1-10 mm off, not on a hole's border)
     pull their closest skin points in turn (the coverage term; ``cover=False`` leaves it out), at
     most ``cover_points`` of them (default :data:`COVER_POINTS`).
     Returns the refined skin vertices in scan coordinates.
@@ -800,7 +806,7 @@ def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int
             pick = np.sort(np.random.default_rng(0).choice(pick, n_cover, replace=False))
         pts = (V[pick], vertex_normals(V, scan_F)[pick])
     x = nricp_deform(template, proj, sim.apply(np.asarray(R, np.float64)[:ns]), np.asarray(outer_ids),
-                     iterations=iterations, exclude_faces=border, cover=pts)
+                     iterations=iterations, stiffness=tuple(stiffness), exclude_faces=border, cover=pts)
     return sim.invert(x)
 
 
