@@ -409,6 +409,9 @@ def test_nricp_refinement_unfolds_a_registration_and_keeps_off_hole_rims(templat
     assert err[hole].max() < 1e-3  # over the hole: held by the smoothness, not pulled to the rim
     with pytest.raises(InputError, match="refine_iterations"):
         refine_nricp(template, ids, scan, scan, G, sim, iterations=-1)
+    for bad in ((30.0,), (30.0, 0.0), (30.0, np.nan), 5.0):
+        with pytest.raises(InputError, match="stiffness must be two positive numbers"):
+            refine_nricp(template, ids, scan, scan, G, sim, stiffness=bad)
 
 
 def test_nricp_refinement_covers_a_dent_the_closest_points_alone_span(template):

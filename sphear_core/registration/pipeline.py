@@ -776,8 +776,9 @@ def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int
     In the template frame (``sim``: scan -> template), the outer skin ``outer_ids`` is pulled to
     its closest scan points, not to faces on a hole's border, against the template's own shape
     as the smoothness prior (:func:`sphear_core.registration.nricp.nricp_deform`, the stiffness
-    decaying from ``stiffness[0]`` to ``stiffness[1]``, default :data:`REFINE_STIFFNESS`); scan points the skin does not reach (1-10 mm off, not on a hole's border)
-    pull their closest skin points in turn (the coverage term; ``cover=False`` leaves it out), at
+    decaying from ``stiffness[0]`` to ``stiffness[1]``, default :data:`REFINE_STIFFNESS`); scan
+    points the skin does not reach (1-10 mm off, not on a hole's border) pull their closest skin
+    points in turn (the coverage term; ``cover=False`` leaves it out), at
     most ``cover_points`` of them (default :data:`COVER_POINTS`).
     Returns the refined skin vertices in scan coordinates.
     """
@@ -788,6 +789,9 @@ def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int
 
     ns = template.n_skin_vertices
     _check_refine_iterations(iterations)
+    stiff = np.asarray(stiffness, np.float64) if np.ndim(stiffness) == 1 else np.zeros(0)
+    if stiff.shape != (2,) or not np.all(np.isfinite(stiff) & (stiff > 0)):
+        raise InputError(f"stiffness must be two positive numbers (first round, last round), got {stiffness!r}")
     V = sim.apply(np.asarray(scan_V, np.float64))
     proj = ExactSurfaceProjector(V, scan_F)
     border = _border_faces(scan_F, len(V))
@@ -806,7 +810,7 @@ def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int
             pick = np.sort(np.random.default_rng(0).choice(pick, n_cover, replace=False))
         pts = (V[pick], vertex_normals(V, scan_F)[pick])
     x = nricp_deform(template, proj, sim.apply(np.asarray(R, np.float64)[:ns]), np.asarray(outer_ids),
-                     iterations=iterations, stiffness=tuple(stiffness), exclude_faces=border, cover=pts)
+                     iterations=iterations, stiffness=tuple(stiff), exclude_faces=border, cover=pts)
     return sim.invert(x)
 
 
