@@ -38,11 +38,10 @@ from landmark_colors import errors  # noqa: E402
 
 
 def _rot(axis: str, deg: float) -> np.ndarray:
-    a = np.radians(deg)
-    c, s = np.cos(a), np.sin(a)
-    return {"x": np.array([[1, 0, 0], [0, c, -s], [0, s, c]]),
-            "y": np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]),
-            "z": np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])}[axis]
+    """The rotation by ``deg`` degrees about one axis ("x", "y" or "z")."""
+    from sphear_core.geometry.rotations import euler_to_matrix
+
+    return euler_to_matrix(np.radians(deg) * (np.arange(3) == "xyz".index(axis)))
 
 
 # x_scan = R @ x_upright; pitch is about X, yaw about Y, roll about Z

@@ -584,6 +584,7 @@ def test_auto_landmarks_render_a_tilted_face_upright(template):
     landmarks come back close to the upright scan's, much closer than the tilted views' ones."""
     pytest.importorskip("mediapipe")
     import sphear_core.registration.pipeline as pl
+    from sphear_core.geometry.rotations import euler_to_matrix
     from sphear_core.landmarks.template_facemesh import reliable_points
     from sphear_core.registration.prior import template_surface
 
@@ -591,10 +592,7 @@ def test_auto_landmarks_render_a_tilted_face_upright(template):
     T = reliable_points(template)
     P0, info0 = pl.scan_landmarks_auto(V, F, template_points=T)
     assert info0["face_tilt_deg"] < pl.UPRIGHT_MIN_DEG and "upright" not in info0["orientation"]
-    a, b = np.radians(-35.0), np.radians(20.0)
-    pitch = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
-    roll = np.array([[np.cos(b), -np.sin(b), 0], [np.sin(b), np.cos(b), 0], [0, 0, 1]])
-    R = pitch @ roll  # x_scan = R @ x_upright
+    R = euler_to_matrix(np.radians([-35.0, 20.0, 0.0]), "XZY")  # x_scan = Rx(-35) @ Rz(20) @ x_upright
     first = []
     real = pl._scan_landmarks
 

@@ -451,8 +451,10 @@ def _upright_views(V, F, P, info, M, T, fit, name, options) -> tuple[np.ndarray,
     pose, as its points were found) and detected again; the new landmarks are kept when they fit
     the template's points no worse (RMS ``fit``, mm). The benchmark's upright heads tilt up to
     10 degrees by their own pose, and re-rendering those in their face's frame did not help."""
+    from sphear_core.geometry.rotations import matrix_to_axis_angle
+
     tilt = M @ face_rotation(P, T)
-    angle = rotation_angle_deg(tilt)
+    angle = float(np.degrees(np.linalg.norm(matrix_to_axis_angle(tilt))))
     info["face_tilt_deg"] = round(angle, 2)
     if not angle > UPRIGHT_MIN_DEG:
         return P, info
@@ -493,11 +495,6 @@ def face_rotation(P: np.ndarray, template_points: np.ndarray, min_points: int = 
     few points fit."""
     fitted = _face_similarity(P, template_points, min_points)
     return np.eye(3) if fitted is None else np.asarray(fitted[0].rotation, np.float64)
-
-
-def rotation_angle_deg(R: np.ndarray) -> float:
-    """The angle (degrees) of a rotation matrix (3, 3)."""
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
 
 
 def _face_similarity(P, template_points, min_points):
