@@ -162,12 +162,17 @@ def _fit_texture(texture, max_side: int, what: str) -> np.ndarray:
     return _unit_rgb(t, what)
 
 
+def _shrink_factor(shape, max_side: int) -> int:
+    """The whole factor :func:`_shrink_texture` reduces an image of ``shape`` (H, W, ...) by (1: none)."""
+    return -(-max(shape[:2]) // max_side)
+
+
 def _shrink_texture(t: np.ndarray, max_side: int) -> np.ndarray:
     """A texture (H, W, C) reduced by the smallest whole factor k that brings both sides to at
     most ``max_side``: each output pixel is the mean of a k x k block (the last row and column of
     blocks padded with the edge pixels, so uv move by less than one source pixel)."""
     h, w, c = t.shape
-    k = -(-max(h, w) // max_side)
+    k = _shrink_factor((h, w), max_side)
     H, W = -(-h // k) * k, -(-w // k) * k
     t = np.pad(t, ((0, H - h), (0, W - w), (0, 0)), mode="edge")
     return t.reshape(H // k, k, W // k, k, c).mean(axis=(1, 3), dtype=np.float32)
@@ -903,7 +908,7 @@ def texture_atlas(images, uv, face_uv, face_texture, fill_rgb, *, max_side: int 
         image = item() if callable(item) else item
         if image is not None:
             h, w = np.shape(image)[:2]
-            factor = -(-max(h, w) // inner)
+            factor = _shrink_factor((h, w), inner)
             tiles[k] = (_fit_texture(image, inner, f"texture {k}").astype(np.float32), w / factor, h / factor)
             del image
     cell = max([max(t.shape[:2]) for t, _, _ in tiles.values()] + [1]) + 2 * pad  # no larger than needed
