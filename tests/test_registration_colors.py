@@ -280,7 +280,7 @@ def test_a_scan_with_several_textures_is_shown_with_each(tmp_path, caplog):
     assert m.texture_path is None and [t.name for t in m.textures] == ["skin.png", "skin2.png"]
     assert m.face_texture.tolist() == [0] * 10 + [1] * (len(F) - 10)
 
-    def colours(c, mesh):  # (F, 3): each face's colour at its uv centroid, in the renders' texture
+    def colours(c):  # (F, 3): each face's colour at its uv centroid, in the renders' texture
         return _sample_bilinear(np.asarray(c.texture, np.float64), c.uv[c.face_uv].mean(1))
 
     def own(mesh, name):  # the same, read from the face's own image
@@ -288,14 +288,14 @@ def test_a_scan_with_several_textures_is_shown_with_each(tmp_path, caplog):
 
     c = scan_colors(m, path)
     assert c.kind == "texture" and "2 textures (skin.png, skin2.png) packed into one" in c.source
-    got = colours(c, m)
+    got = colours(c)
     np.testing.assert_allclose(got[:10], own(m, "skin.png")[:10], atol=1e-5)
     np.testing.assert_allclose(got[10:], own(m, "skin2.png")[10:], atol=1e-5)
     (tmp_path / "skin2.png").unlink()
     with caplog.at_level("WARNING"):
         c = scan_colors(m, path)
     assert "skin2.png unreadable, its faces in skin tone" in c.source and "skin2.png" in caplog.text
-    got = colours(c, m)
+    got = colours(c)
     np.testing.assert_allclose(got[:10], own(m, "skin.png")[:10], atol=1e-5)
     np.testing.assert_allclose(got[10:], np.tile(SKIN_RGB, (len(F) - 10, 1)), atol=1e-6)
     (tmp_path / "skin.png").unlink()
@@ -319,7 +319,7 @@ def test_a_scan_with_several_textures_is_shown_with_each(tmp_path, caplog):
     m = load_mesh(tmp_path / "two.gltf")
     assert m.texture_bytes is None and m.texture_path is None and len(m.textures) == 2
     assert len(m.faces) == 2 * len(F) and m.face_texture.tolist() == [0] * len(F) + [1] * len(F)
-    got = colours(scan_colors(m, tmp_path / "two.gltf"), m)
+    got = colours(scan_colors(m, tmp_path / "two.gltf"))
     np.testing.assert_allclose(got[:len(F)], np.tile([200 / 255, 0, 0], (len(F), 1)), atol=1e-5)
     np.testing.assert_allclose(got[len(F):], np.tile([0, 0, 150 / 255], (len(F), 1)), atol=1e-5)
 
