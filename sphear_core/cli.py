@@ -229,7 +229,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="snap the result onto the scan where it is within 2 mm (default), or keep the "
                         "embedding's surface as it is")
     p.add_argument("--refine-iterations", type=int, default=REFINE_ITERATIONS,
-                   help=f"rounds of non-rigid ICP from the registration before the projection (default "
+                   help=f"rounds of (point-to-plane) non-rigid ICP from the registration before the projection (default "
                         f"{REFINE_ITERATIONS}; not in the paper: takes out the embedding's local folds and blur; 0 "
                         "with --project none gives the paper's R = g(f(V_t, c_t), c_s))")
     p.add_argument("--adaptive", type=float, default=None,

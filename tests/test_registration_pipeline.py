@@ -452,6 +452,83 @@ def test_nricp_refinement_covers_a_dent_the_closest_points_alone_span(template):
         refine_nricp(template, ids, rest, scan, G, sim, cover=True, cover_points=0)
 
 
+def test_point_to_plane_round_matches_a_direct_solve_of_the_coupled_system():
+    """One point-to-plane ICP round (conjugate gradients, preconditioned per coordinate) solves the
+    coupled 3n system that a sparse LU solves, with and without the coverage rows."""
+    from scipy.sparse import csr_matrix, diags, identity, kron
+    from scipy.sparse.linalg import spsolve
+
+    from sphear_core.geometry.data import skin_adjacency
+    from sphear_core.registration.nricp import _plane_step
+
+    V, F = _ico(3)
+    n = len(V)
+    A = skin_adjacency(F, n)
+    L = (diags(np.asarray(A.sum(1)).ravel()) - A).tocsr()
+    LtL = (L.T @ L).tocsr()
+    rng = np.random.default_rng(0)
+    x = V + 0.003 * rng.normal(size=V.shape)
+    v = np.sort(rng.choice(n, n * 2 // 3, replace=False))
+    c = x[v] + 0.001 * rng.normal(size=(len(v), 3))
+    nrm = rng.normal(size=(len(v), 3))
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    C = csr_matrix((np.full(30, 1 / 3), (np.repeat(np.arange(10), 3), F[:10].ravel())), shape=(10, n))
+    points = V[F[:10]].mean(1) + 0.002
+    for cover in (False, True):
+        b = 0.1
+        blocks = nrm[:, :, None] * nrm[:, None, :] + b * np.eye(3)
+        at = 3 * v[:, None] + np.arange(3)
+        W = csr_matrix((blocks.ravel(), (np.repeat(at, 3, 1).ravel(), np.tile(at, (1, 3)).ravel())), shape=(3 * n,) * 2)
+        P = kron(LtL, identity(3), format="csr")
+        M = W + 1e-3 * identity(3 * n) + 20.0 * P
+        data = np.zeros((n, 3))
+        data[v] = np.einsum("kij,kj->ki", blocks, c)
+        rhs = data.ravel() + 1e-3 * x.ravel() + 20.0 * (P @ V.ravel())
+        if cover:
+            C3 = kron(C, identity(3), format="csr")
+            M, rhs = M + C3.T @ C3, rhs + C3.T @ points.ravel()
+        direct = spsolve(M.tocsc(), rhs).reshape(n, 3)
+        got = _plane_step(x, V, LtL, 20.0, v, c, nrm, b, *((C, points) if cover else (None, None)))
+        assert np.abs(got - direct).max() < 1e-9, np.abs(got - direct).max()
+        assert np.abs(direct - x).max() > 1e-4  # the round moves the skin
+
+
+def test_nricp_refinement_slides_a_registration_back_along_the_surface(template):
+    """A registration slid sideways over the nose, each vertex still on the scan (a subdivided
+    template): pulled to the closest points, the vertices stay nearly where they are and only the
+    prior drags them back; pulled to the tangent planes (the default) they slide back to the template."""
+    import trimesh
+
+    from sphear_core.ops.proximity import ExactSurfaceProjector
+    from sphear_core.registration.baselines import Similarity
+    from sphear_core.registration.nricp import nricp_deform
+    from sphear_core.registration.pipeline import refine_nricp
+    from sphear_core.registration.prior import outer_skin
+
+    ns = template.n_skin_vertices
+    rest = template.vertices[:ns].astype(np.float64)
+    ids, _ = outer_skin(template)
+    S, G = trimesh.remesh.subdivide(rest, template.faces[template.skin_faces])
+    nose = template.landmark_points(template.vertices.astype(np.float64), "478")[1]
+    near = np.exp(-(np.linalg.norm(rest - nose, axis=1) / 0.03) ** 2)
+    onto = ExactSurfaceProjector(S, G)
+    slid = onto.project(rest + 0.004 * near[:, None] * np.array([1.0, 0.0, 0.0]))[0]
+    moved = near > 0.3
+    start = np.linalg.norm(slid - rest, axis=1)[moved].mean()
+    sim = Similarity(1.0, np.eye(3), np.zeros(3))
+    err, gap = {}, {}
+    for weight in (None, 0.1):
+        out = refine_nricp(template, ids, slid, S, G, sim, iterations=4, point_weight=weight)
+        err[weight] = np.linalg.norm(out - rest, axis=1)[moved].mean()
+        gap[weight] = onto.project(out[ids])[3].mean()
+    assert start > 1.5e-3 and err[None] < 0.5 * start, (start, err)  # 1.8 mm -> 0.6 mm
+    assert err[0.1] < 0.1 * err[None], err  # -> 0.04 mm
+    assert gap[0.1] < 1.5 * gap[None] + 1e-6 and gap[0.1] < 2e-5, gap  # and still on the scan
+    for bad in (-0.1, np.nan, "0.1x", True):
+        with pytest.raises(InputError, match="point_weight must be None or a number"):
+            nricp_deform(template, onto, rest, ids, iterations=1, point_weight=bad)
+
+
 def test_register_refuses_bad_refine_iterations_before_training(template):
     from sphear_core.registration.pipeline import register
 

@@ -37,6 +37,12 @@ MIN_LANDMARKS = 100  # of the 468 skin landmarks
 # had been tuned (docs/registration.md, benchmarks/results/registration/icp_schedule/).
 REFINE_ITERATIONS = 20
 REFINE_STIFFNESS = (30.0, 10.0)
+# The ICP's data term: None pulls each skin vertex to its closest scan point (until stop 19); a number
+# b pulls it to the scan's tangent plane there, keeping b of the point-to-point pull, so the vertex
+# slides along the scan and the template prior places it (nricp_deform's point_weight). Chosen on two
+# of the MakeHuman targets above; on the 30 ICT targets the face correspondence went 2.282 -> 1.957
+# mm, lower on 24 (docs/registration.md, benchmarks/results/registration/icp_data_term/).
+REFINE_POINT_WEIGHT = 0.1
 COVER_POINTS = 65536  # scan points at most that the ICP's coverage term looks at (refine_nricp)
 TEXTURE_MAX_SIDE = 2048  # larger scan textures are box-filtered down for the landmark renders (512 px views)
 MAX_TRAIN_FACES = 2_000_000  # larger scans are subsampled to a point set for training
@@ -606,11 +612,11 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
     ``project``: "scan" (default) snaps the registered outer skin onto the scan where it is within
     2 mm (:func:`.projection.project_onto_scan`, not in the paper); "none" keeps the embedding's
     R = g(f(V_t, c_t), c_s) as it is. Either way ``metrics`` reports the embedding's own fit too.
-    ``refine_iterations`` (default 12; not in the paper) rounds of non-rigid ICP
-    (:func:`refine_nricp`) run from the registration before the projection: the embedding gives
-    the global correspondence, the ICP takes out its local folds and blur. On the benchmark's
-    clean ICT targets this lowers the face correspondence error from ~3.4 to ~2.6 mm and
-    scan-to-template from ~0.5 to ~0.1 mm. ``refine_iterations=0, project="none"`` gives the
+    ``refine_iterations`` (default :data:`REFINE_ITERATIONS`; not in the paper) rounds of
+    non-rigid ICP (:func:`refine_nricp`, point-to-plane) run from the registration before the
+    projection: the embedding gives the global correspondence, the ICP takes out its local folds
+    and blur. On the benchmark's clean ICT targets this lowers the face correspondence error from
+    ~3.1 to ~1.9 mm and scan-to-template from ~0.4 to ~0.1 mm. ``refine_iterations=0, project="none"`` gives the
     paper's ``R = g(f(V_t, c_t), c_s)`` unchanged.
     ``progress_callback(step, steps, losses)`` follows the training; ``stage_callback(text)`` is
     told each stage as it starts ("checking the scan", "landmarks: ...", "training", "non-rigid
@@ -740,6 +746,7 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
         "scan_to_written_mesh_mm": _mm(_surface_distance(R, skin_F, s2t_points)), **fit,
         "projection": proj_report.to_dict() if proj_report is not None else None,
         "refine_iterations": int(refine_iterations),
+        "refine_stiffness": list(REFINE_STIFFNESS), "refine_point_weight": REFINE_POINT_WEIGHT,
         "scan_report": {k: v for k, v in rep.__dict__.items()},
         "template_hash": tpl.hash,
     }
@@ -772,7 +779,8 @@ def _check_refine_iterations(n) -> None:
 
 
 def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int = REFINE_ITERATIONS,
-                 stiffness=REFINE_STIFFNESS, cover: bool = True, cover_points: int | None = None) -> np.ndarray:
+                 stiffness=REFINE_STIFFNESS, cover: bool = True, cover_points: int | None = None,
+                 point_weight: float | None = REFINE_POINT_WEIGHT) -> np.ndarray:
     """Non-rigid ICP of a registration ``R`` (template vertices in scan coordinates) onto the scan.
 
     In the template frame (``sim``: scan -> template), the outer skin ``outer_ids`` is pulled to
@@ -781,8 +789,10 @@ def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int
     decaying from ``stiffness[0]`` to ``stiffness[1]``, default :data:`REFINE_STIFFNESS`); scan
     points the skin does not reach (1-10 mm off, not on a hole's border) pull their closest skin
     points in turn (the coverage term; ``cover=False`` leaves it out), at
-    most ``cover_points`` of them (default :data:`COVER_POINTS`).
-    Returns the refined skin vertices in scan coordinates.
+    most ``cover_points`` of them (default :data:`COVER_POINTS`). ``point_weight`` (default
+    :data:`REFINE_POINT_WEIGHT`): the skin is pulled to the scan's tangent planes there, free to
+    slide along them (:func:`~sphear_core.registration.nricp.nricp_deform`); None pulls it to the
+    closest points themselves. Returns the refined skin vertices in scan coordinates.
     """
     from sphear_core.ops.proximity import ExactSurfaceProjector
     from sphear_core.ops.topology import vertex_normals
@@ -812,7 +822,8 @@ def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int
             pick = np.sort(np.random.default_rng(0).choice(pick, n_cover, replace=False))
         pts = (V[pick], vertex_normals(V, scan_F)[pick])
     x = nricp_deform(template, proj, sim.apply(np.asarray(R, np.float64)[:ns]), np.asarray(outer_ids),
-                     iterations=iterations, stiffness=tuple(stiff), exclude_faces=border, cover=pts)
+                     iterations=iterations, stiffness=tuple(stiff), exclude_faces=border, cover=pts,
+                     point_weight=point_weight)
     return sim.invert(x)
 
 
