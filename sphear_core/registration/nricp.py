@@ -108,11 +108,14 @@ def _plane_step(x, x0, LtL, lam, v, c, normals, point_weight, C, points, *, rtol
     if C is not None:
         K = K + C.T @ C
         rhs = rhs + C.T @ points
-    rhs[v] += normals * (normals * c).sum(1, keepdims=True) + point_weight * c
+    def block(Y):  # each pulled vertex's 3 x 3 block (n n^T + b I) applied to its row of Y
+        return normals * (normals * Y).sum(1, keepdims=True) + point_weight * Y
+
+    rhs[v] += block(c)
 
     def apply(X):
         out = K @ X
-        out[v] += normals * (normals * X[v]).sum(1, keepdims=True) + point_weight * X[v]
+        out[v] += block(X[v])
         return out
 
     mean = np.zeros(n)
