@@ -443,7 +443,7 @@ def test_nricp_refinement_covers_a_dent_the_closest_points_alone_span(template):
     soft = (30.0, 1.0)
     assert gap[True, soft] < 0.7 * gap[False, soft], gap  # 1.9 -> 1.1 mm
     assert gap[True, soft] < 1.5e-3, gap
-    # the default's stiffer end follows the dent less, and the term still helps: 2.2 -> 1.7 mm
+    # the default's stiffer end (30 -> 20) follows the dent less, and the term still helps: 2.3 -> 1.9 mm
     assert gap[True, None] < 0.85 * gap[False, None] and gap[True, None] < 2e-3, gap
     # the term's scan points are a random subset: 16 of them over the whole head miss the dent
     out = refine_nricp(template, ids, rest, scan, G, sim, cover=True, cover_points=16)

@@ -31,12 +31,14 @@ log = logging.getLogger(__name__)
 
 MIN_LANDMARKS = 100  # of the 468 skin landmarks
 # The non-rigid ICP after the embedding (register's default; see refine_nricp): its rounds and its
-# stiffness, decaying from the first value to the second. Until stop 19: 12 rounds, 30 -> 1. Chosen
-# on the 10 MakeHuman expression targets with noise and holes (face correspondence from the saved SR
-# results 5.000 -> 4.701 mm, lower on 9 of 10) and validated on the 30 ICT targets, on which nothing
-# had been tuned (docs/registration.md, benchmarks/results/registration/icp_schedule/).
-REFINE_ITERATIONS = 20
-REFINE_STIFFNESS = (30.0, 10.0)
+# stiffness, decaying from the first value to the second. Until stop 19: 12 rounds, 30 -> 1; stop 19:
+# 20 rounds, 30 -> 10, chosen on the 10 MakeHuman expression targets with noise and holes (face
+# correspondence from the saved SR results 5.000 -> 4.701 mm, lower on 9 of 10) and validated on the
+# 30 ICT targets. Since stop 21: 30 rounds, 30 -> 20, with the point-to-plane term below (MakeHuman
+# 4.477 -> 4.416 mm, lower on 6 of 10; ICT 1.957 -> 1.901 mm, lower on 21 of 30; docs/registration.md,
+# benchmarks/results/registration/icp_schedule/ and icp_data_term/).
+REFINE_ITERATIONS = 30
+REFINE_STIFFNESS = (30.0, 20.0)
 # The ICP's data term: None pulls each skin vertex to its closest scan point (until stop 19); a number
 # b pulls it to the scan's tangent plane there, keeping b of the point-to-point pull, so the vertex
 # slides along the scan and the template prior places it (nricp_deform's point_weight). Chosen on two
