@@ -50,6 +50,7 @@ def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: 
     deg = np.asarray(A.sum(1)).ravel()
     L = (diags(deg) - A).tocsr()
     x0 = template.vertices[:n].astype(np.float64)
+    LtL = (L.T @ L).tocsr()  # the prior's operator, the same every round
     if point_weight is not None:
         try:
             ok = not isinstance(point_weight, bool) and np.isfinite(float(point_weight)) and float(point_weight) >= 0
@@ -61,7 +62,8 @@ def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: 
         from sphear_core.ops.topology import face_normals
 
         surface_normals = face_normals(proj.vertices, proj.faces)
-        LtL = (L.T @ L).tocsr()
+    else:
+        prior_rhs = L.T @ (L @ x0)
     if cover is not None:
         inside = np.zeros(n, bool)
         inside[ids] = True
@@ -80,8 +82,8 @@ def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: 
             w[ids[gate]] = 1.0
             target = x.copy()
             target[ids] = cp
-            M = diags(w + 1e-3) + lam * (L.T @ L)
-            rhs = w[:, None] * target + 1e-3 * x + lam * (L.T @ (L @ x0))
+            M = diags(w + 1e-3) + lam * LtL
+            rhs = w[:, None] * target + 1e-3 * x + lam * prior_rhs
             if C is not None:
                 M = M + C.T @ C
                 rhs = rhs + C.T @ points
