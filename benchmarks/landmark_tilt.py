@@ -97,18 +97,26 @@ def main(argv=None) -> int:
             print(f"  {key}: tilt {row['face_tilt_deg']} deg, upright {e0:.2f}, given {row['given_mm']:.2f}, "
                   f"auto {row['auto_mm']:.2f} mm ({row['auto_s']:.0f} s)", flush=True)
             res_path.write_text(json.dumps({"targets": res}, indent=1))
-    rows = [(k, v) for k, v in res.items() if k.split(" | ")[0] in args.targets]
+    order = {f"{t} | {tilt}": (i, j) for i, t in enumerate(args.targets) for j, tilt in enumerate(TILTS)}
+    rows = sorted(((k, v) for k, v in res.items() if k in order), key=lambda kv: order[kv[0]])
     lines = [f"automatic landmark error against ground truth on tilted targets, mm ({len(rows)} cases)",
              f"{'target | tilt':40s} {'tilt':>5s} {'upright':>8s} {'given':>7s} {'auto':>7s}  auto rendered upright"]
     for k, v in rows:
         lines.append(f"{k:40s} {v['face_tilt_deg']:5.1f} {v['upright_mm']:8.2f} {v['given_mm']:7.2f} {v['auto_mm']:7.2f}  "
                      f"{'yes' if 'views rendered upright (' in v['orientation'] else 'no'}")
+    for tilt in TILTS:  # the mean over the targets, per tilt
+        sub = [v for k, v in rows if k.split(" | ")[1] == tilt]
+        if sub:
+            lines.append(f"{'mean, ' + tilt + f' ({len(sub)})':40s} {'':5s} "
+                         + " ".join(f"{np.mean([v[f'{m}_mm'] for v in sub]):{w}.2f}"
+                                    for m, w in (("upright", 8), ("given", 7), ("auto", 7))))
     mean = {m: float(np.mean([v[f"{m}_mm"] for _, v in rows])) for m in ("upright", "given", "auto")}
     lines.append(f"{'mean':40s} {'':5s} {mean['upright']:8.2f} {mean['given']:7.2f} {mean['auto']:7.2f}  "
                  f"auto lower than given on {sum(v['auto_mm'] < v['given_mm'] - 1e-9 for _, v in rows)} of {len(rows)}")
     print("\n".join(lines))
     (out / "landmark_tilt.txt").write_text("\n".join(lines) + "\n")
-    res_path.write_text(json.dumps({"targets": res, "summary": mean, "seconds": time.time() - t0}, indent=1))
+    res_path.write_text(json.dumps({"targets": res, "summary": mean, "this_run_seconds": round(time.time() - t0, 1),
+                                    "cases_seconds": round(sum(v["given_s"] + v["auto_s"] for _, v in rows), 1)}, indent=1))
     _plot(out / "landmark_tilt.png", rows)
     return 0
 
@@ -119,7 +127,7 @@ def _plot(path, rows):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(9, 4), dpi=110)
+    fig, ax = plt.subplots(figsize=(max(9.0, 0.32 * len(rows)), 4.5), dpi=110)
     x = np.arange(len(rows))
     for off, m, c in ((-0.27, "upright", "0.6"), (0.0, "given", "tab:red"), (0.27, "auto", "tab:blue")):
         ax.bar(x + off, [v[f"{m}_mm"] for _, v in rows], 0.27, color=c,

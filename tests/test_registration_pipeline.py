@@ -693,6 +693,45 @@ def test_auto_landmarks_render_a_tilted_face_upright(template):
     assert off_mm(P1) < 1.5 and off_mm(P1) < 0.5 * tilted, (off_mm(P1), tilted)
 
 
+@pytest.mark.parametrize("noise_mm, kept", [(2.0, True), (40.0, False)])
+def test_the_upright_rerender_is_kept_when_it_is_still_a_face(template, noise_mm, kept):
+    """The re-render of a tilted face is kept when its landmarks are a face, even when they fit
+    the template's points worse than the tilted views' ones (that RMS does not rank two readings
+    of the same face), and refused when they are not a face. FaceMesh is replaced by fixed points:
+    the tilted views see the template's points turned 40 degrees, the upright views see them
+    with ``noise_mm`` of noise."""
+    import sphear_core.registration.pipeline as pl
+    from sphear_core.geometry.rotations import euler_to_matrix
+    from sphear_core.landmarks.template_facemesh import reliable_points
+
+    T = reliable_points(template)
+    R = euler_to_matrix(np.radians([-30.0, 25.0, 0.0]), "XZY")  # x_scan = R @ x_upright
+    noisy = T + np.random.default_rng(0).normal(0.0, noise_mm * 1e-3, T.shape)
+    calls = []
+
+    def fake(V, F, *options):
+        calls.append(V)
+        return (T @ R.T if len(calls) == 1 else noisy), {}
+
+    real = pl._scan_landmarks
+    pl._scan_landmarks = fake
+    try:
+        P, info = pl.scan_landmarks_auto(template.vertices, template.faces, template_points=T)
+    finally:
+        pl._scan_landmarks = real
+    assert len(calls) == 2 and abs(info["face_tilt_deg"] - 39.0) < 3.0, info
+    fit_u = pl.face_fit_mm(noisy, T)
+    assert pl.face_fit_mm(T @ R.T, T) < 0.01 < fit_u  # the re-render always fits worse here
+    if kept:
+        assert fit_u < pl.FACE_FIT_MAX_MM
+        assert "views rendered upright" in info["orientation"], info["orientation"]
+        np.testing.assert_allclose(P @ R, noisy, atol=1e-9)  # back in the scan's axes
+    else:
+        assert fit_u > pl.FACE_FIT_MAX_MM
+        assert "do not find a face" in info["orientation"], info["orientation"]
+        np.testing.assert_allclose(P, T @ R.T, atol=1e-12)
+
+
 @pytest.mark.mediapipe
 def test_a_scan_without_a_face_is_refused_after_the_orientation_search(template):
     pytest.importorskip("mediapipe")

@@ -461,9 +461,14 @@ def _upright_views(V, F, P, info, M, T, fit, name, options) -> tuple[np.ndarray,
     The face's tilt is the rotation of the similarity from the template's FaceMesh points ``T``
     onto the landmarks ``P`` (scan axes), as the views saw it (``M``: x_rendered = M @ x_scan).
     Beyond :data:`UPRIGHT_MIN_DEG` the scan is rendered in the face's own frame (the template's
-    pose, as its points were found) and detected again; the new landmarks are kept when they fit
-    the template's points no worse (RMS ``fit``, mm). The benchmark's upright heads tilt up to
-    10 degrees by their own pose, and re-rendering those in their face's frame did not help."""
+    pose, as its points were found) and detected again; the new landmarks are kept when they are
+    still a face (RMS fit to the template's points at most :data:`FACE_FIT_MAX_MM`, or no worse
+    than ``fit``, mm). That RMS does not rank two sets of landmarks of the same face: on the tilt
+    benchmark a rule keeping the re-render only when it fitted no worse refused 5 of 45, and in 3
+    of them (tilts of 49-57 degrees) the re-render was 0.5-0.8 mm closer to the ground truth. The
+    re-render is what makes the landmarks independent of how the scan is posed. The benchmark's
+    upright heads tilt up to 10 degrees by their own pose, and re-rendering those in their face's
+    frame did not help."""
     from sphear_core.geometry.rotations import matrix_to_axis_angle
 
     tilt = M @ face_rotation(P, T)
@@ -477,9 +482,9 @@ def _upright_views(V, F, P, info, M, T, fit, name, options) -> tuple[np.ndarray,
     P_u = P_u @ U
     fit_u = face_fit_mm(P_u, T)
     took = f"{time.time() - t1:.0f} s"
-    if not fit_u <= fit:
-        info["orientation"] += (f"; the face is tilted {angle:.0f} degrees, and views rendered upright fit "
-                                f"the template worse ({fit_u:.1f} against {fit:.1f} mm RMS, {took}): not used")
+    if not fit_u <= max(fit, FACE_FIT_MAX_MM):
+        info["orientation"] += (f"; the face is tilted {angle:.0f} degrees, and views rendered upright do not "
+                                f"find a face ({fit_u:.1f} against {fit:.1f} mm RMS, {took}): not used")
         return P, info
     info_u["orientation"] = info["orientation"] + f"; the face is tilted {angle:.0f} degrees: views rendered upright ({took})"
     info_u["face_fit_mm"] = round(fit_u, 3)
