@@ -698,7 +698,7 @@ def test_the_upright_rerender_is_kept_when_it_is_still_a_face(template, noise_mm
     """The re-render of a tilted face is kept when its landmarks are a face, even when they fit
     the template's points worse than the tilted views' ones (that RMS does not rank two readings
     of the same face), and refused when they are not a face. FaceMesh is replaced by fixed points:
-    the tilted views see the template's points turned 40 degrees, the upright views see them
+    the tilted views see the template's points turned 39 degrees, the upright views see them
     with ``noise_mm`` of noise."""
     import sphear_core.registration.pipeline as pl
     from sphear_core.geometry.rotations import euler_to_matrix
