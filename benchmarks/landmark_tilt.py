@@ -104,13 +104,16 @@ def main(argv=None) -> int:
     for k, v in rows:
         lines.append(f"{k:40s} {v['face_tilt_deg']:5.1f} {v['upright_mm']:8.2f} {v['given_mm']:7.2f} {v['auto_mm']:7.2f}  "
                      f"{'yes' if 'views rendered upright (' in v['orientation'] else 'no'}")
-    for tilt in TILTS:  # the mean over the targets, per tilt
-        sub = [v for k, v in rows if k.split(" | ")[1] == tilt]
+    def means(cases):
+        return {m: float(np.mean([v[f"{m}_mm"] for v in cases])) for m in ("upright", "given", "auto")}
+
+    for j, tilt in enumerate(TILTS):  # the mean over the targets, per tilt
+        sub = [v for k, v in rows if order[k][1] == j]
         if sub:
-            lines.append(f"{'mean, ' + tilt + f' ({len(sub)})':40s} {'':5s} "
-                         + " ".join(f"{np.mean([v[f'{m}_mm'] for v in sub]):{w}.2f}"
-                                    for m, w in (("upright", 8), ("given", 7), ("auto", 7))))
-    mean = {m: float(np.mean([v[f"{m}_mm"] for _, v in rows])) for m in ("upright", "given", "auto")}
+            t = means(sub)
+            lines.append(f"{'mean, ' + tilt + f' ({len(sub)})':40s} {'':5s} {t['upright']:8.2f} {t['given']:7.2f} "
+                         f"{t['auto']:7.2f}")
+    mean = means([v for _, v in rows])
     lines.append(f"{'mean':40s} {'':5s} {mean['upright']:8.2f} {mean['given']:7.2f} {mean['auto']:7.2f}  "
                  f"auto lower than given on {sum(v['auto_mm'] < v['given_mm'] - 1e-9 for _, v in rows)} of {len(rows)}")
     print("\n".join(lines))

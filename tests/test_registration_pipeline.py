@@ -655,7 +655,7 @@ def test_auto_landmarks_find_a_scan_that_comes_upside_down(template):
 
 
 @pytest.mark.mediapipe
-def test_auto_landmarks_render_a_tilted_face_upright(template):
+def test_auto_landmarks_render_a_tilted_face_upright(template, monkeypatch):
     """A head tilted between the axes (pitched 35 degrees, rolled 20) is detected as given, its
     tilt read from the similarity onto the template's points, and rendered again upright: the
     landmarks come back close to the upright scan's, much closer than the tilted views' ones."""
@@ -677,11 +677,8 @@ def test_auto_landmarks_render_a_tilted_face_upright(template):
         first.append(real(*args, **kw))
         return first[-1]
 
-    pl._scan_landmarks = keep_first
-    try:
-        P1, info1 = pl.scan_landmarks_auto(V @ R.T, F, template_points=T)
-    finally:
-        pl._scan_landmarks = real
+    monkeypatch.setattr(pl, "_scan_landmarks", keep_first)
+    P1, info1 = pl.scan_landmarks_auto(V @ R.T, F, template_points=T)
     assert "views rendered upright" in info1["orientation"], info1["orientation"]
     assert abs(info1["face_tilt_deg"] - np.degrees(np.arccos((np.trace(R) - 1) / 2))) < 5.0
 
@@ -694,7 +691,7 @@ def test_auto_landmarks_render_a_tilted_face_upright(template):
 
 
 @pytest.mark.parametrize("noise_mm, kept", [(2.0, True), (40.0, False)])
-def test_the_upright_rerender_is_kept_when_it_is_still_a_face(template, noise_mm, kept):
+def test_the_upright_rerender_is_kept_when_it_is_still_a_face(template, noise_mm, kept, monkeypatch):
     """The re-render of a tilted face is kept when its landmarks are a face, even when they fit
     the template's points worse than the tilted views' ones (that RMS does not rank two readings
     of the same face), and refused when they are not a face. FaceMesh is replaced by fixed points:
@@ -713,12 +710,8 @@ def test_the_upright_rerender_is_kept_when_it_is_still_a_face(template, noise_mm
         calls.append(V)
         return (T @ R.T if len(calls) == 1 else noisy), {}
 
-    real = pl._scan_landmarks
-    pl._scan_landmarks = fake
-    try:
-        P, info = pl.scan_landmarks_auto(template.vertices, template.faces, template_points=T)
-    finally:
-        pl._scan_landmarks = real
+    monkeypatch.setattr(pl, "_scan_landmarks", fake)
+    P, info = pl.scan_landmarks_auto(template.vertices, template.faces, template_points=T)
     assert len(calls) == 2 and abs(info["face_tilt_deg"] - 39.0) < 3.0, info
     fit_u = pl.face_fit_mm(noisy, T)
     assert pl.face_fit_mm(T @ R.T, T) < 0.01 < fit_u  # the re-render always fits worse here
