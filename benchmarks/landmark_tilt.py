@@ -11,7 +11,10 @@ turned by a few fixed tilts, and its landmarks are found three ways:
   again upright.
 
 Each snapped landmark is scored against the ground truth of the template landmark it is matched
-to (as ``landmark_colors.py`` does), after turning it back into the upright target's axes.
+to (as ``landmark_colors.py`` does), after turning it back into the upright target's axes. The
+landmarks are as detected (``correction=None``): the learned correction
+(``sphear_core.landmarks.correction``, applied by ``register`` since stop 23) comes after the
+orientation handling this measures, and the committed results predate it.
 
     python benchmarks/landmark_tilt.py --targets clean_neutral_00 mh_clean_expr_03 noise_expr_02 --out DIR
 
@@ -80,13 +83,13 @@ def main(argv=None) -> int:
                 continue
             if tgt is None:
                 tgt = bench._target(template, ict, int(idx), variant, kind == "expr", name)
-                P0, _ = scan_landmarks_auto(tgt.vertices, tgt.faces, template_points=T)
+                P0, _ = scan_landmarks_auto(tgt.vertices, tgt.faces, template_points=T, correction=None)
                 e0 = float(np.nanmean(errors(template, tgt, P0, lm)))
             Vs = np.asarray(tgt.vertices, np.float64) @ R.T
             t1 = time.time()
-            Pg, _ = scan_landmarks_auto(Vs, tgt.faces, template_points=T, orientation="given")
+            Pg, _ = scan_landmarks_auto(Vs, tgt.faces, template_points=T, orientation="given", correction=None)
             t2 = time.time()
-            Pa, info = scan_landmarks_auto(Vs, tgt.faces, template_points=T)
+            Pa, info = scan_landmarks_auto(Vs, tgt.faces, template_points=T, correction=None)
             row = {"upright_mm": e0, "given_mm": float(np.nanmean(errors(template, tgt, Pg @ R, lm))),
                    "auto_mm": float(np.nanmean(errors(template, tgt, Pa @ R, lm))),
                    "given_points": int(np.isfinite(Pg).all(1)[:468].sum()),

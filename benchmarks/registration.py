@@ -162,6 +162,11 @@ def run_target(template, ict, idx, variant, expression, args, cache: Path) -> di
     missing = [] if done is None else [m for m in args.methods if m not in DERIVED and m not in done["methods"]]
     if done is not None and not add and not missing or args.collect_only:
         return done
+    corrected = done is not None and done["landmarks"].get("correction", {}).get("why") != "not asked for" \
+        and "correction" in done["landmarks"]
+    if done is not None and args.landmarks == "auto" and corrected == args.no_landmark_correction:
+        raise SystemExit(f"{out}: cached with the landmarks {'corrected' if corrected else 'as detected'}; use "
+                         f"another --out (or {'drop' if corrected else 'pass'} --no-landmark-correction)")
     lock = cache / f"{name}.lock"
     if not _claim(lock):
         print(f"  {name}: being computed by another process, skipped here", flush=True)
@@ -272,7 +277,8 @@ def _run_target(template, ict, idx, variant, expression, args, name: str, out: P
         P, lm_info = gt_landmarks(template, tgt, face, bary), {"source": "ground truth"}
     else:
         P, lm_info = scan_landmarks_auto(tgt.vertices, tgt.faces, refine=args.refine,
-                                         refine_steps=args.refine_steps, seed=seed)
+                                         refine_steps=args.refine_steps, seed=seed,
+                                         correction=None if args.no_landmark_correction else "default")
         if args.template_landmarks == "facemesh":
             from sphear_core.landmarks.template_facemesh import template_facemesh_landmarks
 
@@ -386,6 +392,9 @@ def main(argv=None) -> int:
                     help="auto: 16 views + FaceMesh for every method; gt: oracle landmarks (registration alone)")
     ap.add_argument("--refine", default="snap", choices=("snap", "embedding", "none"),
                     help="how auto landmarks go onto the scan surface (embedding = paper eq. 7)")
+    ap.add_argument("--no-landmark-correction", action="store_true",
+                    help="auto landmarks as detected (default: register()'s, corrected by the committed model, "
+                         "sphear_core.landmarks.correction; stop 22 and before: as detected)")
     ap.add_argument("--template-landmarks", default="facemesh", choices=("facemesh", "defined"),
                     help="template side of the auto landmarks (facemesh: detector-consistent)")
     ap.add_argument("--all-template-landmarks", action="store_true",
@@ -550,6 +559,9 @@ def main(argv=None) -> int:
             # the detector renders' lighting, per target (those from before it was recorded had the
             # renderer's default upper-left key and right fill)
             "landmark_lights": dict(Counter(r["landmarks"].get("lights", OLD_LIGHTS) for r in results)),
+            # the learned landmark correction, per target (targets from before stop 23 were not corrected)
+            "landmark_correction": dict(Counter("applied" if r["landmarks"].get("correction", {}).get("applied")
+                                                else "not applied" for r in results)),
             "threads": args.threads, "n_per_cell": args.n, "cpu_count": os.cpu_count()}
     (out / "registration.json").write_text(json.dumps({"meta": meta, "summary": summary}, indent=1, default=float))
     print(f"wrote {out / 'registration.json'}")

@@ -4,6 +4,7 @@
     sphear template-sheet --out F     render the template contact sheet (PNG)
     sphear template-check             validate the template (topology, UVs, rig, landmarks)
     sphear template-landmarks         rebuild the template's FaceMesh-consistent landmarks
+    sphear landmark-correction --work D   rebuild the learned correction of the automatic landmarks
     sphear register --scan S --out D  register the template to a scan (or a folder of scans)
     sphear data geometry --out D      make G's training set from ICT-FaceKit and MakeHuman (resumable)
     sphear train geometry --data D --out M   train G (resumable from checkpoints)
@@ -66,7 +67,9 @@ def _model_components():
     out = []
     for name, rel, what in (("geometry G", "geometry/geometry.npz", "shape/expression decoders"),
                             ("appearance T", "appearance/appearance.npz", "albedo/normal generators"),
-                            ("hair H", "hair/hair.npz", "strand generator")):
+                            ("hair H", "hair/hair.npz", "strand generator"),
+                            ("landmark correction", "registration/landmark_correction.npz",
+                             "learned correction of the automatic landmarks")):
         p = assets / rel
         if p.is_file():
             from sphear_core.io.modelfile import read_header
@@ -114,6 +117,19 @@ def cmd_template_landmarks(args) -> int:
     return 0
 
 
+def cmd_landmark_correction(args) -> int:
+    from sphear_core.landmarks.correction import ASSET, TRAIN_COUNTS, build_correction, save_correction
+    from sphear_core.template.template import load_template
+
+    tpl = load_template(args.template)
+    model = build_correction(tpl, args.work, counts={v: getattr(args, v) for v in TRAIN_COUNTS}, progress=print)
+    out = save_correction(args.out or ASSET, tpl, model)
+    cv = model.info["cross_validation_mm"]
+    print(f"wrote {out}: {len(model.points)} points, {model.info['n_train']} heads; held-out landmark error "
+          f"{cv['as detected']:.3f} mm as detected, {cv[str(model.info['ridge'])]:.3f} mm corrected")
+    return 0
+
+
 def cmd_register(args) -> int:
     from tqdm import tqdm
 
@@ -126,7 +142,8 @@ def cmd_register(args) -> int:
               refine_landmarks="none" if args.no_refine else args.refine,
               template_landmarks=args.template_landmarks, project=args.project, orientation=args.orientation,
               units=args.units,
-              refine_iterations=args.refine_iterations, use_colors=args.colors)
+              refine_iterations=args.refine_iterations, use_colors=args.colors,
+              landmark_correction=not args.no_landmark_correction)
     if args.adaptive is not None:
         kw["adaptive_sampling"] = args.adaptive
     if args.lr_warmup is not None:
@@ -135,7 +152,7 @@ def cmd_register(args) -> int:
         # the paper's registration: auto landmarks refined through the scan's embedding (eq. 7) against the
         # template's defined points, training from random weights with its loss and sampling, R as it is
         kw.update(prior=None, w_def=0.0, adaptive_sampling=0.0, lr_warmup=0, refine_iterations=0, project="none",
-                  refine_landmarks="embedding", template_landmarks="defined")
+                  refine_landmarks="embedding", template_landmarks="defined", landmark_correction=False)
     if scan.is_dir():
         n = sum(1 for p in scan.iterdir() if p.suffix.lower() in SCAN_SUFFIXES)
         print(f"registering {n} scans from {scan} into {args.out} (finished ones are skipped)")
@@ -180,6 +197,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="sphear", description="SPHEAR: a complete statistical 3D head model")
     ap.add_argument("-v", "--verbose", action="store_true", help="log progress")
     ap.add_argument("--version", action="version", version=f"sphear {sphear_core.__version__}")
+    from sphear_core.landmarks.correction import TRAIN_COUNTS
+
     sub = ap.add_subparsers(dest="command", required=True)
     p = sub.add_parser("info", help="print the installed model components, versions and dims")
     p.add_argument("--template", default=None, help="template file (default: embedded)")
@@ -200,6 +219,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--template", default=None)
     p.add_argument("--out", default=None, help="default: the committed asset")
     p.set_defaults(func=cmd_template_landmarks)
+    p = sub.add_parser("landmark-correction", help="(re)build the learned correction of the automatic landmarks "
+                       "from random ICT-FaceKit heads (about 20 s per head)")
+    p.add_argument("--template", default=None)
+    for variant, n in TRAIN_COUNTS.items():
+        p.add_argument(f"--{variant}", type=int, default=n, help=f"{variant} heads per kind (neutral, expression); "
+                       f"default {n}")
+    p.add_argument("--work", required=True, help="folder for the training heads' landmarks (resumable)")
+    p.add_argument("--out", default=None, help="default: the committed asset")
+    p.set_defaults(func=cmd_landmark_correction)
     p = sub.add_parser("register", help="register the template to a scan (or a folder of scans, resumable)")
     p.add_argument("--scan", required=True, help="scan file (.obj .ply .glb .gltf .stl) or a folder of them")
     p.add_argument("--out", required=True, help="output folder")
@@ -238,6 +266,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr-warmup", type=int, default=None,
                    help=f"linear learning-rate warm-up steps (default min({LR_WARMUP_MAX}, steps/4); not in the "
                         "paper, 0 = none)")
+    p.add_argument("--no-landmark-correction", action="store_true",
+                   help="keep the automatic landmarks as detected (default: corrected by the committed model of what "
+                        "FaceMesh reads wrong about a face's shape; not in the paper, see docs/registration.md)")
     p.add_argument("--paper", action="store_true",
                    help="the paper's registration exactly: auto landmarks refined through the scan's embedding "
                         "(eq. 7) and matched to the template's defined points, random initial weights (no template "

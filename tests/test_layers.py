@@ -28,6 +28,7 @@ def test_sphear_info_lists_components():
     out = subprocess.run([sys.executable, "-m", "sphear_core.cli", "info"], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert "template" in out.stdout and "15 joints" in out.stdout and "geometry" in out.stdout
+    assert "landmark correction" in out.stdout and "n_train=" in out.stdout
 
 
 def test_template_sheet_writes_a_png(tmp_path):

@@ -711,7 +711,7 @@ def test_the_upright_rerender_is_kept_when_it_is_still_a_face(template, noise_mm
         return (T @ R.T if len(calls) == 1 else noisy), {}
 
     monkeypatch.setattr(pl, "_scan_landmarks", fake)
-    P, info = pl.scan_landmarks_auto(template.vertices, template.faces, template_points=T)
+    P, info = pl.scan_landmarks_auto(template.vertices, template.faces, template_points=T, correction=None)
     assert len(calls) == 2 and abs(info["face_tilt_deg"] - 39.0) < 3.0, info
     fit_u = pl.face_fit_mm(noisy, T)
     assert pl.face_fit_mm(T @ R.T, T) < 0.01 < fit_u  # the re-render always fits worse here

@@ -376,7 +376,8 @@ def _refine_mode(refine) -> str:
 
 def scan_landmarks_auto(V, F, *, refine="snap", refine_steps: int = 1500, seed: int = 0,
                         device="cpu", colors: ScanColors | None = None,
-                        orientation: str = "auto", template_points=None, name: str = "scan") -> tuple[np.ndarray, dict]:
+                        orientation: str = "auto", template_points=None, name: str = "scan",
+                        correction="default") -> tuple[np.ndarray, dict]:
     """The 478 FaceMesh landmarks of a scan: 16 views, detection, triangulation, then onto the surface.
 
     The views expect SPHEAR's axes (+Y up, the face toward +Z). ``orientation="auto"`` (default)
@@ -391,6 +392,12 @@ def scan_landmarks_auto(V, F, *, refine="snap", refine_steps: int = 1500, seed: 
     rendered again upright, in its own frame (:func:`_upright_views`). ``info["orientation"]``
     says what was done, ``info["face_fit_mm"]`` gives the fit and ``info["face_tilt_deg"]`` the
     tilt the views saw. "given" renders the scan as it is.
+
+    ``correction`` (not in the paper): the learned correction of what FaceMesh reads wrong about a
+    face's shape (:mod:`sphear_core.landmarks.correction`), applied last: "default" the committed
+    model for the default template, a :class:`~sphear_core.landmarks.correction.LandmarkCorrection`,
+    or None (the landmarks as detected). Its model maps to the template's FaceMesh points, so it
+    belongs with ``template_landmarks="facemesh"``. ``info["correction"]`` says what it did.
 
     ``colors`` (:class:`ScanColors`, checked against V and F): the renders show the scan's own
     colour; without, a uniform skin tone.
@@ -445,6 +452,17 @@ def scan_landmarks_auto(V, F, *, refine="snap", refine_steps: int = 1500, seed: 
                 info["orientation"] += f"; the landmarks {found} and no other axis-aligned orientation fits better ({searched})"
         if np.isfinite(fit):
             P, info = _upright_views(V, F, P, info, M, T, fit, name, (refine, refine_steps, seed, device, colors))
+    if isinstance(correction, str):
+        if correction != "default":
+            raise InputError(f"correction must be 'default', a LandmarkCorrection or None, got {correction!r}")
+        from sphear_core.landmarks.correction import load_correction
+        from sphear_core.template.template import default_template
+
+        correction = load_correction(default_template())
+    if correction is not None:
+        P, info["correction"] = correction.apply(P, V, F)
+    else:
+        info["correction"] = {"applied": False, "why": "not asked for"}
     info["seconds"] = round(time.time() - t0, 2)
     return P, info
 
@@ -595,7 +613,7 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
              device="cpu", refine_landmarks="snap", template_landmarks="auto", prior="default",
              project="scan", refine_iterations: int = REFINE_ITERATIONS, progress_callback=None, name: str = "scan",
              colors: ScanColors | None = None, stage_callback=None, orientation: str = "auto",
-             units: str = "auto", **train_options) -> Registration:
+             units: str = "auto", landmark_correction: bool = True, **train_options) -> Registration:
     """Register the template's skin to a scan.
 
     ``landmarks``: "auto" or a (478, 3) array in the scan's units (NaN = missing).
@@ -613,6 +631,10 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
     points; "facemesh" the same points as FaceMesh finds them on the template
     (:mod:`sphear_core.landmarks.template_facemesh`), so a detector's systematic offsets cancel;
     "auto" (default) picks "facemesh" for auto landmarks and "defined" for given ones.
+    ``landmark_correction`` (default True; not in the paper): auto landmarks matched to the
+    template's FaceMesh points are corrected by the committed model of what FaceMesh reads wrong
+    about a face's shape (:mod:`sphear_core.landmarks.correction`; made for the default template,
+    so another template's scans are not corrected, which is logged). Not used with given landmarks.
     ``prior``: "default" (the committed template prior, see :mod:`.prior`), a path, or None to
     train from random weights as in the paper. The scan is similarity-aligned to the template by
     its landmarks before training and the result mapped back, so the scan may be in any pose.
@@ -673,8 +695,17 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
     fm_points = reliable_points(tpl) if template_landmarks == "facemesh" or (auto and orientation == "auto") else None
     if auto:
         stages.start("landmarks: 16 views, FaceMesh, triangulation")
+        correction = None
+        if landmark_correction and template_landmarks == "facemesh":
+            from sphear_core.landmarks.correction import load_correction
+
+            correction = load_correction(tpl)
         P, lm_info = scan_landmarks_auto(V, F, refine=refine_landmarks, seed=seed, device=device,
-                                         colors=colors, orientation=orientation, template_points=fm_points, name=name)
+                                         colors=colors, orientation=orientation, template_points=fm_points, name=name,
+                                         correction=correction)
+        if correction is None and landmark_correction:
+            lm_info["correction"]["why"] = ("the template side is the defined points" if template_landmarks == "defined"
+                                            else "no model for this template")
         if colors is not None:
             lm_info["colour_source"] = colors.source
     else:

@@ -160,9 +160,10 @@ def build_maps(shared=None, *, steps: int = 6000, seed: int = 0, out: Path | Non
     for name in sources:
         V, F = ict_scan(ict) if name == "ict" else mh_scan(mh, tpl)
         t0 = time.time()
-        # the refinement runs below, against the source's own triangles (not the closed scan)
+        # the refinement runs below, against the source's own triangles (not the closed scan); the landmarks as
+        # detected, as the committed maps were built (before the learned correction, stop 23)
         reg = register(V, F, template=tpl, steps=steps, seed=seed, name=name, refine_iterations=0,
-                       progress_callback=progress_callback)
+                       progress_callback=progress_callback, landmark_correction=False)
         tri = np.full(tpl.n_vertices, -1, np.int64)
         bary = np.zeros((tpl.n_vertices, 3))
         dist = np.full(n_skin, np.nan)

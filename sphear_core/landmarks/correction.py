@@ -1,0 +1,257 @@
+"""A learned correction of a scan's automatic landmarks: what FaceMesh gets wrong about a face's shape.
+
+The template side of automatic registration (:mod:`.template_facemesh`) cancels FaceMesh's bias
+on the template itself. What is left is identity-dependent: on a face unlike the template's,
+FaceMesh reads the shape partly wrong, in ways that follow from the shape it reads. That part can
+be learned from heads whose correspondence is known. Each training scan (a random ICT-FaceKit
+identity, neutral or with a random expression, re-tessellated like the registration benchmark's
+targets, clean, with noise or with holes; none of the benchmark's own seeds) gives its snapped
+automatic landmarks and the ground truth of the template's FaceMesh points on it, both taken by
+a similarity onto the template's points. A kernel ridge regression (linear kernel) maps the
+detected deviation from the template's points, all of them at once, to the true one.
+
+Applied to a scan, the landmarks go into the template's frame by the same similarity, are
+replaced by the prediction, go back, and are snapped onto the scan again. A point moved more than
+:data:`MAX_SHIFT_M` keeps its detection (the prediction is trusted only as far as the training
+heads reach), and landmarks with too few of the model's points found are left as detected.
+
+The model is computed by the project (``sphear landmark-correction``, about 20 s of rendering and
+detection per training scan) and committed as ``assets/registration/landmark_correction.npz``; a
+file made for another template is refused.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from sphear_core.errors import InputError, TemplateMismatchError
+
+log = logging.getLogger(__name__)
+
+ASSET = Path(__file__).resolve().parents[1] / "assets" / "registration" / "landmark_correction.npz"
+COMPONENT = "landmark_correction"
+MAX_SHIFT_M = 0.008  # a prediction moving a landmark farther than this is not used for that landmark
+MIN_FOUND = 0.9  # of the model's points, the fraction a scan's landmarks must have for the correction
+RIDGE = 1e-2  # the regression's default ridge (m^2 over all the model's coordinates); build_correction chooses it by CV
+
+
+def _similarity(A: np.ndarray, B: np.ndarray):
+    """(s, R, t) of the similarity x -> s R x + t taking the rows of A onto those of B (least squares)."""
+    ma, mb = A.mean(0), B.mean(0)
+    a, b = A - ma, B - mb
+    U, S, Vt = np.linalg.svd(a.T @ b)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    R = (U @ D @ Vt).T
+    s = float((S * np.diag(D)).sum() / (a ** 2).sum())
+    return s, R, mb - s * ma @ R.T
+
+
+@dataclass(frozen=True)
+class LandmarkCorrection:
+    """``points`` (K,) the landmark indices (of 478) the model uses; ``T`` (K, 3) the template's
+    FaceMesh points there (template frame, m); ``x_mean``, ``y_mean`` (3K,) the training scans'
+    mean detected and true deviations from ``T``; ``A`` (n, 3K) the centred detected deviations and
+    ``B`` (n, 3K) the dual ridge solution, so that a deviation ``x`` predicts
+    ``y_mean + ((x - x_mean) A^T) B``."""
+
+    points: np.ndarray
+    T: np.ndarray
+    x_mean: np.ndarray
+    y_mean: np.ndarray
+    A: np.ndarray
+    B: np.ndarray
+    info: dict
+
+    def predict(self, deviation: np.ndarray) -> np.ndarray:
+        """(K, 3) the true deviation from ``T`` the model expects for a detected one (K, 3; NaN
+        rows are taken as the template's own points)."""
+        x = np.nan_to_num(np.asarray(deviation, np.float64)).ravel()
+        return (self.y_mean + ((x - self.x_mean) @ self.A.T) @ self.B).reshape(-1, 3)
+
+    def apply(self, P: np.ndarray, V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, dict]:
+        """Corrected landmarks (478, 3) of a scan (V, F) from its automatic ones ``P`` (478, 3,
+        NaN where not found; scan frame), snapped onto the scan; and a summary for ``metrics.json``."""
+        from sphear_core.ops.proximity import snap_to_surface
+
+        P = np.asarray(P, np.float64)
+        if P.shape != (478, 3):
+            raise InputError(f"landmarks must be (478, 3), got {P.shape}")
+        Q = P[self.points]
+        ok = np.isfinite(Q).all(1)
+        if ok.mean() < MIN_FOUND:
+            return P, {"applied": False, "why": f"only {int(ok.sum())} of the model's {len(ok)} points found"}
+        s, R, t = _similarity(Q[ok], self.T[ok])
+        x = np.where(ok[:, None], s * Q @ R.T + t - self.T, np.nan)
+        y = self.predict(x)
+        Qc = ((y + self.T - t) @ R) / s  # back in the scan's frame
+        Qc, _, _, _ = snap_to_surface(np.where(ok[:, None], Qc, np.nan), V, F)
+        shift = np.linalg.norm(Qc - Q, axis=1)
+        use = ok & (shift <= MAX_SHIFT_M)
+        out = P.copy()
+        out[self.points[use]] = Qc[use]
+        return out, {"applied": True, "points": int(use.sum()), "kept_as_detected": int((ok & ~use).sum()),
+                     "shift_mm_mean": round(float(shift[use].mean() * 1e3), 3) if use.any() else 0.0,
+                     "shift_mm_max": round(float(shift[use].max() * 1e3), 3) if use.any() else 0.0}
+
+
+def deviations(P: np.ndarray, G: np.ndarray, T: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A training scan's detected and true deviations (K, 3) from the template's points ``T`` (K, 3),
+    both in the template's frame by the similarity of the detected landmarks ``P`` (478, 3) onto
+    ``T``; ``G`` (478, 3) the ground truth. NaN where either is missing."""
+    Q, H = np.asarray(P, np.float64)[points], np.asarray(G, np.float64)[points]
+    ok = np.isfinite(Q).all(1) & np.isfinite(H).all(1)
+    s, R, t = _similarity(Q[ok], T[ok])
+    nan = np.where(ok[:, None], 0.0, np.nan)
+    return s * Q @ R.T + t - T + nan, s * H @ R.T + t - T + nan
+
+
+def fit_correction(X: np.ndarray, Y: np.ndarray, points: np.ndarray, T: np.ndarray, *, ridge: float = RIDGE,
+                   info: dict | None = None) -> LandmarkCorrection:
+    """The model from training deviations ``X`` (detected) and ``Y`` (true), (n, K, 3) each
+    (:func:`deviations`; NaN rows of X are the template's points, NaN rows of Y the mean's)."""
+    X = np.asarray(X, np.float64)
+    Y = np.asarray(Y, np.float64)
+    if X.ndim != 3 or X.shape != Y.shape or X.shape[1:] != (len(points), 3) or len(X) < 2:
+        raise InputError(f"training deviations must be two (n >= 2, {len(points)}, 3) arrays, got {X.shape} and {Y.shape}")
+    Xf = np.nan_to_num(X).reshape(len(X), -1)
+    Ym = np.nanmean(Y, 0)
+    Yf = np.where(np.isfinite(Y), Y, Ym).reshape(len(Y), -1)
+    x_mean, y_mean = Xf.mean(0), Yf.mean(0)
+    A = Xf - x_mean
+    B = np.linalg.solve(A @ A.T + ridge * np.eye(len(A)), Yf - y_mean)
+    return LandmarkCorrection(np.asarray(points, np.int64), np.asarray(T, np.float64), x_mean, y_mean, A, B,
+                              {"ridge": ridge, "n_train": len(X), **(info or {})})
+
+
+def cross_validate(X: np.ndarray, Y: np.ndarray, points, T, ridges, folds: int = 5, seed: int = 0) -> dict:
+    """Mean landmark error (m, in the template's frame) of held-out training scans, per ridge, and as detected."""
+    n = len(X)
+    fold = np.random.default_rng(seed).permutation(n) % folds
+    out = {"as detected": float(np.nanmean(np.linalg.norm(X - Y, axis=2)))}
+    for r in ridges:
+        e = []
+        for k in range(folds):
+            m = fit_correction(X[fold != k], Y[fold != k], points, T, ridge=r)
+            e += [float(np.nanmean(np.linalg.norm(m.predict(X[i]) - Y[i], axis=1))) for i in np.where(fold == k)[0]]
+        out[float(r)] = float(np.mean(e))
+    return out
+
+
+def training_sample(template, ict, seed: int, *, variant: str, expression: bool, lm=None):
+    """One training scan's (automatic landmarks (478, 3), ground truth of the template's FaceMesh
+    points (478, 3)): a random ICT-FaceKit head (:func:`~sphear_core.registration.synthetic.make_target`)."""
+    from sphear_core.landmarks.template_facemesh import template_facemesh_landmarks
+    from sphear_core.registration.pipeline import scan_landmarks_auto
+    from sphear_core.registration.synthetic import make_target
+
+    lm = lm if lm is not None else template_facemesh_landmarks(template).reliable(template)
+    tgt = make_target(ict, template, np.random.default_rng(seed), name=f"train_{seed}", expression=expression,
+                      variant=variant)
+    P, _ = scan_landmarks_auto(tgt.vertices, tgt.faces, seed=seed, correction=None)
+    G = np.einsum("lk,lkd->ld", lm.bary, tgt.gt_vertices[template.faces[lm.face]])
+    return np.where(lm.valid[:, None], P, np.nan), np.where(lm.valid[:, None], G, np.nan)
+
+
+TRAIN_VARIANTS = ("clean", "noise", "holes")
+TRAIN_COUNTS = {"clean": 40, "noise": 20, "holes": 20}  # heads per kind (neutral, expression) in the committed model
+TRAIN_FIRST_INDEX = 50  # the registration benchmark's seed scheme from this index on; the benchmark uses 0-49
+RIDGES = (1e-5, 1e-4, 1e-3, 1e-2, 1e-1)
+
+
+def training_seed(variant: str, expression: bool, i: int) -> int:
+    """The seed of training head ``i``: the registration benchmark's seed of target
+    ``TRAIN_FIRST_INDEX + i`` (``benchmarks/registration.py``), so that no training head is a
+    benchmark target."""
+    return 1000 * (1 + TRAIN_VARIANTS.index(variant)) + 100 * int(expression) + TRAIN_FIRST_INDEX + i
+
+
+def build_correction(template, work, *, counts=None, ridges=RIDGES, progress=None) -> LandmarkCorrection:
+    """Render and detect the training heads (``counts`` per variant and kind, default
+    :data:`TRAIN_COUNTS`; each kept in ``work`` as it is done, so a stopped build resumes), choose
+    the ridge by 5-fold cross-validation and fit the model on all of them."""
+    from sphear_core.landmarks.template_facemesh import template_facemesh_landmarks
+    from sphear_core.template.sources import load_ict
+
+    counts = dict(TRAIN_COUNTS if counts is None else counts)
+    work = Path(work)
+    work.mkdir(parents=True, exist_ok=True)
+    lm = template_facemesh_landmarks(template).reliable(template)
+    ict = None
+    P_all, G_all = [], []
+    for variant in TRAIN_VARIANTS:
+        for expression in (False, True):
+            for i in range(counts.get(variant, 0)):
+                seed = training_seed(variant, expression, i)
+                f = work / f"{variant}_{'expr' if expression else 'neutral'}_{seed}.npz"
+                if not f.is_file():
+                    ict = ict if ict is not None else load_ict()
+                    P, G = training_sample(template, ict, seed, variant=variant, expression=expression, lm=lm)
+                    tmp = f.with_name(f".{f.stem}.tmp.npz")
+                    np.savez(tmp, P=P, G=G)
+                    tmp.replace(f)
+                    if progress is not None:
+                        progress(f"  {f.name}")
+                z = np.load(f)
+                P_all.append(z["P"])
+                G_all.append(z["G"])
+    P_all, G_all = np.stack(P_all), np.stack(G_all)
+    points = points_of(template, MIN_FOUND, P_all, lm)
+    T = lm.points(template.vertices, template.faces)[points]
+    pairs = [deviations(P, G, T, points) for P, G in zip(P_all, G_all, strict=True)]
+    X, Y = np.stack([x for x, _ in pairs]), np.stack([y for _, y in pairs])
+    cv = cross_validate(X, Y, points, T, ridges)
+    ridge = min(ridges, key=lambda r: cv[float(r)])
+    info = {"heads": counts, "first_index": TRAIN_FIRST_INDEX, "source": "ICT-FaceKit random identities",
+            "cross_validation_mm": {str(k): round(v * 1e3, 4) for k, v in cv.items()}}
+    return fit_correction(X, Y, points, T, ridge=ridge, info=info)
+
+
+def points_of(template, min_found: float, P_all: np.ndarray, lm=None) -> np.ndarray:
+    """The landmark indices (of the 468 face points) the model uses: reliable on the template and
+    found on at least ``min_found`` of the training scans ``P_all`` (n, 478, 3)."""
+    from sphear_core.landmarks.template_facemesh import template_facemesh_landmarks
+
+    lm = lm if lm is not None else template_facemesh_landmarks(template).reliable(template)
+    found = np.isfinite(np.asarray(P_all)).all(2).mean(0) >= min_found
+    return np.where(lm.valid[:468] & found[:468])[0]
+
+
+def save_correction(path, template, model: LandmarkCorrection) -> Path:
+    from sphear_core.io.modelfile import save_model_file
+
+    arrays = {"points": model.points, "T": model.T, "x_mean": model.x_mean, "y_mean": model.y_mean,
+              "A": model.A.astype(np.float32), "B": model.B.astype(np.float32)}
+    return save_model_file(path, arrays, component=COMPONENT, template_hash=template.hash,
+                           dims={"points": len(model.points), "n_train": len(model.A)},
+                           extra={"training": model.info})
+
+
+def load_correction(template, path=None) -> LandmarkCorrection | None:
+    """The committed model when it was made for ``template`` (else None, logged); a given ``path``
+    must exist and match the template."""
+    from sphear_core.io.modelfile import load_model_file
+
+    p = Path(path) if path is not None else ASSET
+    if path is None and not p.is_file():
+        log.warning("%s is missing; the automatic landmarks are not corrected", p)
+        return None
+    try:
+        mf = load_model_file(p, component=COMPONENT, template_hash=template.hash)
+    except TemplateMismatchError:
+        if path is not None:
+            raise
+        log.warning("%s was made for another template; the automatic landmarks are not corrected", p)
+        return None
+    a = {k: np.asarray(mf[k], np.float64) for k in ("T", "x_mean", "y_mean", "A", "B")}
+    K = len(np.asarray(mf["points"]))
+    if a["T"].shape != (K, 3) or a["A"].shape != a["B"].shape or a["A"].shape[1:] != (3 * K,) \
+            or a["x_mean"].shape != (3 * K,) or a["y_mean"].shape != (3 * K,) or not all(np.isfinite(v).all() for v in a.values()):
+        from sphear_core.errors import ModelFileError
+
+        raise ModelFileError(f"{p}: the landmark correction's arrays do not fit together or are not finite")
+    return LandmarkCorrection(np.asarray(mf["points"], np.int64), a["T"], a["x_mean"], a["y_mean"], a["A"], a["B"],
+                              dict(mf.header.get("training", {})))

@@ -1,0 +1,190 @@
+"""The learned correction of automatic landmarks (sphear_core.landmarks.correction)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sphear_core.errors import InputError, ModelFileError, TemplateMismatchError
+from sphear_core.landmarks import correction as lc
+
+
+def _rotation(rng):
+    q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    return q * np.sign(np.linalg.det(q))
+
+
+def _toy(rng, n, K=40, rank=4, exaggerate=1.6, noise=2e-4):
+    """True deviations from a low-rank shape space; detections exaggerate them and add noise, and
+    come in a random similarity (which deviations() must take out)."""
+    T = rng.normal(0, 0.03, (K, 3))
+    basis = rng.normal(0, 1e-3, (rank, K, 3))
+    Y = np.einsum("nr,rkd->nkd", rng.standard_normal((n, rank)), basis)
+    X = exaggerate * Y + rng.normal(0, noise, Y.shape)
+    return T, X, Y
+
+
+def test_the_regression_learns_a_detectors_systematic_error_and_cross_validation_sees_it():
+    rng = np.random.default_rng(0)
+    T, X, Y = _toy(rng, 60)
+    points = np.arange(len(T))
+    cv = lc.cross_validate(X, Y, points, T, [1e-6, 1e-1])
+    assert cv[1e-6] < 0.3 * cv["as detected"]  # learned: the exaggeration and the noise off the shape space
+    assert cv[1e-1] > cv[1e-6]  # a ridge far too large predicts the mean
+    m = lc.fit_correction(X[:50], Y[:50], points, T, ridge=1e-6)
+    held = [np.linalg.norm(m.predict(X[i]) - Y[i], axis=1).mean() for i in range(50, 60)]
+    raw = [np.linalg.norm(X[i] - Y[i], axis=1).mean() for i in range(50, 60)]
+    assert np.mean(held) < 0.3 * np.mean(raw)
+
+
+def test_deviations_take_out_the_scans_pose_and_scale():
+    rng = np.random.default_rng(1)
+    T, X, Y = _toy(rng, 1, K=478)
+    R, s, t = _rotation(rng), 7.0, rng.normal(0, 1, 3)
+    P = s * (T + X[0]) @ R.T + t  # the scan in mm, turned and moved
+    G = s * (T + Y[0]) @ R.T + t
+    points = np.arange(478)
+    x, y = lc.deviations(P, G, T, points)
+    x0, y0 = lc.deviations(T + X[0], T + Y[0], T, points)  # the same head in the template's frame
+    assert np.abs(x - x0).max() < 1e-12 and np.abs(y - y0).max() < 1e-12
+    assert np.abs(x0 - X[0]).max() < 2e-3  # up to what the similarity takes out of the deviation itself
+    P[5] = np.nan
+    x, y = lc.deviations(P, G, T, points)
+    assert np.isnan(x[5]).all() and np.isnan(y[5]).all() and np.isfinite(x[6]).all()
+
+
+def _sphere():
+    import trimesh
+
+    m = trimesh.creation.icosphere(subdivisions=4, radius=0.1)
+    return np.asarray(m.vertices), np.asarray(m.faces)
+
+
+def test_apply_moves_landmarks_in_the_scans_frame_snaps_them_and_keeps_far_moves_as_detected():
+    rng = np.random.default_rng(2)
+    V, F = _sphere()
+    points = np.arange(100)
+    d = rng.normal(size=(100, 3))
+    T = 0.1 * d / np.linalg.norm(d, axis=1, keepdims=True)  # the template's points, on the sphere
+    tangent = np.cross(T, [0.0, 0.0, 1.0])
+    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+    shift = np.zeros((100, 3))
+    shift[:10] = 0.004 * tangent[:10]  # the model moves 10 points 4 mm along the surface, and one 20 mm
+    shift[10] = 0.02 * tangent[10]
+    model = lc.LandmarkCorrection(points, T, np.zeros(300), shift.ravel(), np.zeros((2, 300)), np.zeros((2, 300)), {})
+    R, s, t = _rotation(rng), 1.3, np.array([0.2, -0.1, 0.05])
+    P = np.full((478, 3), np.nan)
+    P[:100] = s * T @ R.T + t  # the scan's landmarks: the template's points, turned and scaled
+    Vs = s * V @ R.T + t
+    out, info = model.apply(P, Vs, F)
+    assert info["applied"] and info["kept_as_detected"] == 1
+    assert np.isnan(out[100:]).all()  # missing landmarks stay missing
+    assert np.allclose(out[10], P[10])  # the 20 mm move is not trusted
+    r = np.linalg.norm(out[:100] - t, axis=1)
+    assert np.allclose(r, s * 0.1, atol=s * 2e-4)  # on the scan's surface
+    moved = np.linalg.norm(out[:10] - P[:10], axis=1)
+    assert np.allclose(moved, s * 0.004, rtol=0.05)  # 4 mm in the template's scale
+    assert np.allclose(out[11:100], P[11:100], atol=s * 2e-4)
+    few = P.copy()
+    few[:20] = np.nan
+    same, info = model.apply(few, Vs, F)
+    assert not info["applied"] and "80 of the model's 100" in info["why"]
+    assert np.array_equal(same, few, equal_nan=True)
+    with pytest.raises(InputError, match="478, 3"):
+        model.apply(P[:468], Vs, F)
+
+
+def test_the_committed_model_loads_without_pickle_and_refuses_a_bad_or_foreign_file(template, tmp_path):
+    m = lc.load_correction(template)
+    assert m is not None and len(m.points) > 400 and m.A.shape == (m.info["n_train"], 3 * len(m.points))
+    assert m.info["first_index"] == lc.TRAIN_FIRST_INDEX and m.info["ridge"] in lc.RIDGES
+    cv = m.info["cross_validation_mm"]
+    assert cv[str(m.info["ridge"])] < cv["as detected"]
+    p = lc.save_correction(tmp_path / "c.npz", template, m)
+    again = lc.load_correction(template, p)
+    assert np.allclose(again.predict(np.zeros_like(m.T)), m.predict(np.zeros_like(m.T)), atol=1e-9)
+
+    class Other:
+        hash = "0" * 64
+
+    with pytest.raises(TemplateMismatchError):
+        lc.load_correction(Other(), p)
+    assert lc.load_correction(Other()) is None  # the committed file is for the default template: not used
+    from sphear_core.io.modelfile import save_model_file
+
+    bad = save_model_file(tmp_path / "bad.npz", {"points": m.points, "T": m.T, "x_mean": m.x_mean, "y_mean": m.y_mean,
+                                                  "A": m.A[:, :-3], "B": m.B}, component=lc.COMPONENT,
+                          template_hash=template.hash)
+    with pytest.raises(ModelFileError, match="do not fit together"):
+        lc.load_correction(template, bad)
+    (tmp_path / "junk.npz").write_bytes(b"not a zip")
+    with pytest.raises(ModelFileError):
+        lc.load_correction(template, tmp_path / "junk.npz")
+
+
+def test_training_heads_are_never_benchmark_targets():
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("bench", Path(__file__).parents[1] / "benchmarks" / "registration.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    benchmark = {bench._seed(i, v, e) for v in bench.VARIANTS for e in (False, True) for i in range(lc.TRAIN_FIRST_INDEX)}
+    training = {lc.training_seed(v, e, i) for v in lc.TRAIN_VARIANTS for e in (False, True) for i in range(50)}
+    assert len(training) == 300 and not training & benchmark
+    assert lc.training_seed("noise", True, 3) == bench._seed(lc.TRAIN_FIRST_INDEX + 3, "noise", True)
+
+
+@pytest.mark.mediapipe
+def test_the_committed_correction_lowers_the_landmark_error_of_held_out_heads(template, ict):
+    """Two benchmark targets (never training heads): the corrected landmarks are closer to the
+    ground truth of the template's FaceMesh points than the detected ones."""
+    import importlib.util
+    from pathlib import Path
+
+    from sphear_core.registration.pipeline import scan_landmarks_auto
+
+    spec = importlib.util.spec_from_file_location("bench", Path(__file__).parents[1] / "benchmarks" / "registration.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    from sphear_core.landmarks.template_facemesh import template_facemesh_landmarks
+
+    lm = template_facemesh_landmarks(template).reliable(template)
+    model = lc.load_correction(template)
+    raw, fixed = [], []
+    for idx, variant, expression in ((0, "clean", False), (1, "noise", True)):
+        tgt = bench._target(template, ict, idx, variant, expression, "t")
+        P, info = scan_landmarks_auto(tgt.vertices, tgt.faces, seed=bench._seed(idx, variant, expression),
+                                      correction=None)
+        assert info["correction"] == {"applied": False, "why": "not asked for"}
+        Pc, rep = model.apply(P, tgt.vertices, tgt.faces)
+        assert rep["applied"] and rep["points"] > 400
+        G = bench.gt_landmarks(template, tgt, lm.face, lm.bary)
+        ok = lm.valid[:468] & np.isfinite(P[:468]).all(1)
+        raw.append(np.linalg.norm(P[:468] - G[:468], axis=1)[ok].mean())
+        fixed.append(np.linalg.norm(Pc[:468] - G[:468], axis=1)[ok].mean())
+    assert np.mean(fixed) < 0.95 * np.mean(raw), (raw, fixed)
+
+
+def test_register_corrects_auto_landmarks_by_default_and_says_so(template, monkeypatch):
+    """FaceMesh replaced by fixed points (the template's FaceMesh points, 2 mm of noise): register()
+    corrects them with the committed model and records it; landmark_correction=False and the
+    defined template side leave them as detected, and say why."""
+    import sphear_core.registration.pipeline as pl
+    from sphear_core.landmarks.template_facemesh import reliable_points
+    from sphear_core.registration.prior import template_surface
+
+    T = reliable_points(template)
+    noisy = T + np.random.default_rng(0).normal(0.0, 2e-3, T.shape)
+    monkeypatch.setattr(pl, "_scan_landmarks", lambda V, F, *options: (noisy.copy(), {}))
+    V, F, _, _ = template_surface(template)
+    kw = dict(template=template, steps=2, prior=None, project="none", refine_iterations=0)
+    m = pl.register(V, F, **kw).metrics["landmarks"]["correction"]
+    assert m["applied"] and m["points"] > 400 and 0 < m["shift_mm_mean"] < 8
+    m = pl.register(V, F, landmark_correction=False, **kw).metrics["landmarks"]["correction"]
+    assert m == {"applied": False, "why": "not asked for"}
+    m = pl.register(V, F, template_landmarks="defined", **kw).metrics["landmarks"]["correction"]
+    assert not m["applied"] and m["why"] == "the template side is the defined points"
+    from sphear_core.cli import build_parser
+
+    assert not build_parser().parse_args(["register", "--scan", "s", "--out", "o"]).no_landmark_correction
