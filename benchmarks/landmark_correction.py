@@ -30,6 +30,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import registration as bench  # noqa: E402
 from landmark_colors import errors  # noqa: E402
+from landmark_tilt import bar_plot  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -121,23 +122,9 @@ def main(argv=None) -> int:
 
 
 def _plot(path, rows):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(max(9.0, 0.25 * len(rows)), 4.5), dpi=110)
-    x = np.arange(len(rows))
-    ax.bar(x - 0.2, [v["detected_mm"] for _, v in rows], 0.4, color="tab:red", label="as detected")
-    ax.bar(x + 0.2, [v["corrected_mm"] for _, v in rows], 0.4, color="tab:blue", label="corrected")
-    ax.set_xticks(x, [k for k, _ in rows], fontsize=6, rotation=90)
-    ax.set_ylabel("mean landmark error (mm)")
-    ax.set_title("automatic landmarks against the ground truth of the template's FaceMesh points", fontsize=9)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-
+    bar_plot(path, [k for k, _ in rows], [([v["detected_mm"] for _, v in rows], "tab:red", "as detected"),
+                                          ([v["corrected_mm"] for _, v in rows], "tab:blue", "corrected")],
+             inch_per_group=0.25, title="automatic landmarks against the ground truth of the template's FaceMesh points")
 
 if __name__ == "__main__":
     raise SystemExit(main())

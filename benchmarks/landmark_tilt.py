@@ -128,23 +128,34 @@ def main(argv=None) -> int:
 
 
 def _plot(path, rows):
+    """Error per case: the upright target, the tilted one as given, and auto (bars side by side)."""
+    names = {"upright": "target upright", "given": "tilted, as given", "auto": "tilted, auto"}
+    series = [([v[f"{m}_mm"] for _, v in rows], c, names[m]) for m, c in (("upright", "0.6"), ("given", "tab:red"),
+                                                                          ("auto", "tab:blue"))]
+    bar_plot(path, [k.replace(" | ", "\n") for k, _ in rows], series, inch_per_group=0.32)
+
+
+def bar_plot(path, labels, series, *, inch_per_group: float, title: str | None = None,
+             ylabel: str = "mean landmark error (mm)"):
+    """Grouped bars, one group per label, one bar per (values, colour, legend) in ``series``; a PNG at ``path``."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(max(9.0, 0.32 * len(rows)), 4.5), dpi=110)
-    x = np.arange(len(rows))
-    for off, m, c in ((-0.27, "upright", "0.6"), (0.0, "given", "tab:red"), (0.27, "auto", "tab:blue")):
-        ax.bar(x + off, [v[f"{m}_mm"] for _, v in rows], 0.27, color=c,
-               label={"upright": "target upright", "given": "tilted, as given", "auto": "tilted, auto"}[m])
-    ax.set_xticks(x, [k.replace(" | ", "\n") for k, _ in rows], fontsize=6, rotation=90)
-    ax.set_ylabel("mean landmark error (mm)")
+    fig, ax = plt.subplots(figsize=(max(9.0, inch_per_group * len(labels)), 4.5), dpi=110)
+    x = np.arange(len(labels))
+    w = 0.8 / len(series)
+    for k, (values, colour, label) in enumerate(series):
+        ax.bar(x + (k - (len(series) - 1) / 2) * w, values, w, color=colour, label=label)
+    ax.set_xticks(x, labels, fontsize=6, rotation=90)
+    ax.set_ylabel(ylabel)
+    if title:
+        ax.set_title(title, fontsize=9)
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
-
 
 if __name__ == "__main__":
     raise SystemExit(main())
