@@ -36,7 +36,7 @@ ASSET = Path(__file__).resolve().parents[1] / "assets" / "registration" / "landm
 COMPONENT = "landmark_correction"
 MAX_SHIFT_M = 0.008  # a prediction moving a landmark farther than this is not used for that landmark
 MIN_FOUND = 0.9  # of the model's points, the fraction a scan's landmarks must have for the correction
-RIDGE = 1e-2  # the regression's default ridge (m^2 over all the model's coordinates); build_correction chooses it by CV
+RIDGE = 1e-4  # fit_correction's default ridge (m^2, over all the model's coordinates): the committed model's, which build_correction chose by CV
 
 
 def _similarity(A: np.ndarray, B: np.ndarray):
