@@ -162,8 +162,8 @@ def run_target(template, ict, idx, variant, expression, args, cache: Path) -> di
     missing = [] if done is None else [m for m in args.methods if m not in DERIVED and m not in done["methods"]]
     if done is not None and not add and not missing or args.collect_only:
         return done
-    corrected = done is not None and done["landmarks"].get("correction", {}).get("why") != "not asked for" \
-        and "correction" in done["landmarks"]
+    cached = done["landmarks"].get("correction") if done is not None else None  # absent: from before stop 23
+    corrected = cached is not None and cached.get("why") != "not asked for"
     if done is not None and args.landmarks == "auto" and corrected == args.no_landmark_correction:
         raise SystemExit(f"{out}: cached with the landmarks {'corrected' if corrected else 'as detected'}; use "
                          f"another --out (or {'drop' if corrected else 'pass'} --no-landmark-correction)")

@@ -122,13 +122,19 @@ def test_the_committed_model_loads_without_pickle_and_refuses_a_bad_or_foreign_f
         lc.load_correction(template, tmp_path / "junk.npz")
 
 
-def test_training_heads_are_never_benchmark_targets():
+def _benchmark():
+    """benchmarks/registration.py as a module (its seeds, targets and ground truth)."""
     import importlib.util
     from pathlib import Path
 
     spec = importlib.util.spec_from_file_location("bench", Path(__file__).parents[1] / "benchmarks" / "registration.py")
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
+    return bench
+
+
+def test_training_heads_are_never_benchmark_targets():
+    bench = _benchmark()
     benchmark = {bench._seed(i, v, e) for v in bench.VARIANTS for e in (False, True) for i in range(lc.TRAIN_FIRST_INDEX)}
     training = {lc.training_seed(v, e, i) for v in lc.TRAIN_VARIANTS for e in (False, True) for i in range(50)}
     assert len(training) == 300 and not training & benchmark
@@ -139,15 +145,10 @@ def test_training_heads_are_never_benchmark_targets():
 def test_the_committed_correction_lowers_the_landmark_error_of_held_out_heads(template, ict):
     """Two benchmark targets (never training heads): the corrected landmarks are closer to the
     ground truth of the template's FaceMesh points than the detected ones."""
-    import importlib.util
-    from pathlib import Path
-
+    from sphear_core.landmarks.template_facemesh import template_facemesh_landmarks
     from sphear_core.registration.pipeline import scan_landmarks_auto
 
-    spec = importlib.util.spec_from_file_location("bench", Path(__file__).parents[1] / "benchmarks" / "registration.py")
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
-    from sphear_core.landmarks.template_facemesh import template_facemesh_landmarks
+    bench = _benchmark()
 
     lm = template_facemesh_landmarks(template).reliable(template)
     model = lc.load_correction(template)

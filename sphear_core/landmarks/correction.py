@@ -39,17 +39,6 @@ MIN_FOUND = 0.9  # of the model's points, the fraction a scan's landmarks must h
 RIDGE = 1e-4  # fit_correction's default ridge (m^2, over all the model's coordinates): the committed model's, which build_correction chose by CV
 
 
-def _similarity(A: np.ndarray, B: np.ndarray):
-    """(s, R, t) of the similarity x -> s R x + t taking the rows of A onto those of B (least squares)."""
-    ma, mb = A.mean(0), B.mean(0)
-    a, b = A - ma, B - mb
-    U, S, Vt = np.linalg.svd(a.T @ b)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    R = (U @ D @ Vt).T
-    s = float((S * np.diag(D)).sum() / (a ** 2).sum())
-    return s, R, mb - s * ma @ R.T
-
-
 @dataclass(frozen=True)
 class LandmarkCorrection:
     """``points`` (K,) the landmark indices (of 478) the model uses; ``T`` (K, 3) the template's
@@ -76,6 +65,7 @@ class LandmarkCorrection:
         """Corrected landmarks (478, 3) of a scan (V, F) from its automatic ones ``P`` (478, 3,
         NaN where not found; scan frame), snapped onto the scan; and a summary for ``metrics.json``."""
         from sphear_core.ops.proximity import snap_to_surface
+        from sphear_core.registration.baselines import landmark_procrustes
 
         P = np.asarray(P, np.float64)
         if P.shape != (478, 3):
@@ -84,11 +74,10 @@ class LandmarkCorrection:
         ok = np.isfinite(Q).all(1)
         if ok.mean() < MIN_FOUND:
             return P, {"applied": False, "why": f"only {int(ok.sum())} of the model's {len(ok)} points found"}
-        s, R, t = _similarity(Q[ok], self.T[ok])
-        x = np.where(ok[:, None], s * Q @ R.T + t - self.T, np.nan)
-        y = self.predict(x)
-        Qc = ((y + self.T - t) @ R) / s  # back in the scan's frame
-        Qc, _, _, _ = snap_to_surface(np.where(ok[:, None], Qc, np.nan), V, F)
+        sim = landmark_procrustes(Q[ok], self.T[ok])  # scan -> template frame
+        x = np.where(ok[:, None], sim.apply(Q) - self.T, np.nan)
+        Qc = sim.invert(self.predict(x) + self.T)  # back in the scan's frame
+        Qc = snap_to_surface(np.where(ok[:, None], Qc, np.nan), V, F)[0]
         shift = np.linalg.norm(Qc - Q, axis=1)
         use = ok & (shift <= MAX_SHIFT_M)
         out = P.copy()
@@ -102,11 +91,13 @@ def deviations(P: np.ndarray, G: np.ndarray, T: np.ndarray, points: np.ndarray) 
     """A training scan's detected and true deviations (K, 3) from the template's points ``T`` (K, 3),
     both in the template's frame by the similarity of the detected landmarks ``P`` (478, 3) onto
     ``T``; ``G`` (478, 3) the ground truth. NaN where either is missing."""
+    from sphear_core.registration.baselines import landmark_procrustes
+
     Q, H = np.asarray(P, np.float64)[points], np.asarray(G, np.float64)[points]
     ok = np.isfinite(Q).all(1) & np.isfinite(H).all(1)
-    s, R, t = _similarity(Q[ok], T[ok])
+    sim = landmark_procrustes(Q[ok], T[ok])
     nan = np.where(ok[:, None], 0.0, np.nan)
-    return s * Q @ R.T + t - T + nan, s * H @ R.T + t - T + nan
+    return sim.apply(Q) - T + nan, sim.apply(H) - T + nan
 
 
 def fit_correction(X: np.ndarray, Y: np.ndarray, points: np.ndarray, T: np.ndarray, *, ridge: float = RIDGE,
@@ -152,8 +143,7 @@ def training_sample(template, ict, seed: int, *, variant: str, expression: bool,
     tgt = make_target(ict, template, np.random.default_rng(seed), name=f"train_{seed}", expression=expression,
                       variant=variant)
     P, _ = scan_landmarks_auto(tgt.vertices, tgt.faces, seed=seed, correction=None)
-    G = np.einsum("lk,lkd->ld", lm.bary, tgt.gt_vertices[template.faces[lm.face]])
-    return np.where(lm.valid[:, None], P, np.nan), np.where(lm.valid[:, None], G, np.nan)
+    return np.where(lm.valid[:, None], P, np.nan), lm.points(tgt.gt_vertices, template.faces)
 
 
 TRAIN_VARIANTS = ("clean", "noise", "holes")
