@@ -142,7 +142,7 @@ def cmd_register(args) -> int:
               refine_landmarks="none" if args.no_refine else args.refine,
               template_landmarks=args.template_landmarks, project=args.project, orientation=args.orientation,
               units=args.units,
-              refine_iterations=args.refine_iterations, use_colors=args.colors,
+              refine_iterations=args.refine_iterations, refine_prior=args.refine_prior, use_colors=args.colors,
               landmark_correction=not args.no_landmark_correction)
     if args.adaptive is not None:
         kw["adaptive_sampling"] = args.adaptive
@@ -192,7 +192,13 @@ def _forward(fn_name: str):
 
 def build_parser() -> argparse.ArgumentParser:
     # register()'s defaults, for the help (a light import: numpy, no torch)
-    from sphear_core.registration.pipeline import ADAPTIVE_SAMPLING, LR_WARMUP_MAX, REFINE_ITERATIONS
+    from sphear_core.registration.nricp import PRIORS
+    from sphear_core.registration.pipeline import (
+        ADAPTIVE_SAMPLING,
+        LR_WARMUP_MAX,
+        REFINE_ITERATIONS,
+        REFINE_PRIOR,
+    )
 
     ap = argparse.ArgumentParser(prog="sphear", description="SPHEAR: a complete statistical 3D head model")
     ap.add_argument("-v", "--verbose", action="store_true", help="log progress")
@@ -260,6 +266,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"rounds of (point-to-plane) non-rigid ICP from the registration before the projection (default "
                         f"{REFINE_ITERATIONS}; not in the paper: takes out the embedding's local folds and blur; 0 "
                         "with --project none gives the paper's R = g(f(V_t, c_t), c_s))")
+    p.add_argument("--refine-prior", choices=PRIORS, default=REFINE_PRIOR,
+                   help=f"the non-rigid ICP's smoothness prior (default {REFINE_PRIOR}): alike deformation gradients "
+                        "of neighbouring triangles, or the template's uniform-Laplacian coordinates (the older default)")
     p.add_argument("--adaptive", type=float, default=None,
                    help=f"fraction of each step's surface samples drawn where the error is (default "
                         f"{ADAPTIVE_SAMPLING}; not in the paper, 0 = its plain area-uniform sampling)")

@@ -438,7 +438,8 @@ def test_nricp_refinement_covers_a_dent_the_closest_points_alone_span(template):
     for cover in (False, True):
         for stiffness in ((30.0, 1.0), None):  # the schedule before stop 19, and the default
             kw = {} if stiffness is None else {"stiffness": stiffness}
-            out = refine_nricp(template, ids, rest, scan, G, sim, cover=cover, **kw)
+            # the Laplacian prior, which these figures were measured with (the coverage term is the same under either)
+            out = refine_nricp(template, ids, rest, scan, G, sim, cover=cover, prior="laplacian", **kw)
             gap[cover, stiffness] = ExactSurfaceProjector(out, outer_F).project(scan[bump > 0.3])[3].mean()
     soft = (30.0, 1.0)
     assert gap[True, soft] < 0.7 * gap[False, soft], gap  # 1.9 -> 1.1 mm
@@ -446,7 +447,7 @@ def test_nricp_refinement_covers_a_dent_the_closest_points_alone_span(template):
     # the default's stiffer end (30 -> 20) follows the dent less, and the term still helps: 2.3 -> 1.9 mm
     assert gap[True, None] < 0.85 * gap[False, None] and gap[True, None] < 2e-3, gap
     # the term's scan points are a random subset: 16 of them over the whole head miss the dent
-    out = refine_nricp(template, ids, rest, scan, G, sim, cover=True, cover_points=16)
+    out = refine_nricp(template, ids, rest, scan, G, sim, cover=True, cover_points=16, prior="laplacian")
     assert ExactSurfaceProjector(out, outer_F).project(scan[bump > 0.3])[3].mean() > 0.9 * gap[False, None], gap
     with pytest.raises(InputError, match="cover_points must be at least 1"):
         refine_nricp(template, ids, rest, scan, G, sim, cover=True, cover_points=0)
@@ -527,6 +528,66 @@ def test_nricp_refinement_slides_a_registration_back_along_the_surface(template)
     for bad in (-0.1, np.nan, "0.1x", True):
         with pytest.raises(InputError, match="point_weight must be None or a number"):
             nricp_deform(template, onto, rest, ids, iterations=1, point_weight=bad)
+
+
+def test_deformation_prior_leaves_similarities_alike_and_charges_a_bend():
+    """The deformation-gradient prior's form (z - z0)^T Q (z - z0): nothing for a moved copy, only
+    the identity pull for a turned and scaled one, and much more for a bend of the same size."""
+    from scipy.spatial.transform import Rotation
+
+    from sphear_core.registration.nricp import _fourth_vertices, deformation_prior
+
+    V, F = _ico(3)
+
+    def energy(X, w):
+        Q, z0 = deformation_prior(V, F, identity_weight=w)
+        d = np.concatenate([X, _fourth_vertices(X, F)]) - z0
+        return float(np.einsum("ik,ik->", d, Q @ d))
+
+    rot = Rotation.from_euler("xyz", [20, -35, 10], degrees=True).as_matrix()
+    turned = 1.2 * V @ rot.T + np.array([0.01, -0.02, 0.03])
+    bent = V + 0.2 * V[:, [0]] ** 2 / 0.1 * np.array([0.0, 1.0, 0.0])  # up to 2 cm, as the turn moves it
+    assert energy(V + 0.05, 0.1) < 1e-20
+    assert energy(turned, 0.0) < 1e-18 and energy(bent, 0.0) > 1e-8
+    assert energy(bent, 0.0) > 1e6 * energy(turned, 0.0)
+    assert energy(turned, 0.1) > 1e-8  # the identity pull alone charges it
+    with pytest.raises(InputError, match="non-zero area"):
+        deformation_prior(V, np.vstack([F, [[0, 0, 1]]]))
+
+
+def test_deformation_prior_keeps_a_true_correspondence_that_the_laplacian_prior_drifts_from(template, ict):
+    """Started from the ground truth on a re-tessellated ICT head (a seed no benchmark target has),
+    the ICP, free to slide along the scan, drifts from it to where its prior is least: under the
+    template's Laplacian coordinates further than under deformation gradients (the default). Over
+    the first few rounds the two drift alike; the difference is where they settle."""
+    from sphear_core.ops.proximity import ExactSurfaceProjector
+    from sphear_core.registration.baselines import landmark_procrustes
+    from sphear_core.registration.nricp import nricp_deform
+    from sphear_core.registration.pipeline import REFINE_PRIOR, refine_nricp
+    from sphear_core.registration.prior import outer_skin
+    from sphear_core.registration.synthetic import make_target
+
+    ns = template.n_skin_vertices
+    rest = template.vertices[:ns].astype(np.float64)
+    ids, _ = outer_skin(template)
+    tgt = make_target(ict, template, np.random.default_rng(7), name="drift")
+    truth = tgt.gt_vertices[:ns].astype(np.float64)
+    ok = np.isfinite(truth).all(1)
+    start = np.where(ok[:, None], truth, landmark_procrustes(rest[ok], truth[ok]).apply(rest))
+    face = ok & np.isin(template.vertex_part[:ns], [template.part_id(p) for p in ("face", "lips")])
+    sim = landmark_procrustes(start[ids], rest[ids])
+    drift = {}
+    for prior in ("laplacian", "deformation"):
+        out = refine_nricp(template, ids, start, tgt.vertices, tgt.faces, sim, prior=prior)  # register()'s 30 rounds
+        drift[prior] = np.linalg.norm(out - truth, axis=1)[face].mean()
+    assert REFINE_PRIOR == "deformation"
+    assert drift["deformation"] < 0.8 * drift["laplacian"], drift
+    with pytest.raises(InputError, match="refine_prior must be one of"):
+        refine_nricp(template, ids, start, tgt.vertices, tgt.faces, sim, iterations=1, prior="cotangent")
+    onto = ExactSurfaceProjector(sim.apply(tgt.vertices), tgt.faces)
+    for bad in (-1.0, np.nan, True, "0.1"):
+        with pytest.raises(InputError, match="identity_weight must be a number"):
+            nricp_deform(template, onto, rest, ids, iterations=1, prior="deformation", identity_weight=bad)
 
 
 def test_register_refuses_bad_refine_iterations_before_training(template):

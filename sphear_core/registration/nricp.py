@@ -19,9 +19,18 @@ COVER_GATE_M = 1e-3  # a scan point farther than this from the deformed skin pul
 COVER_MAX_M = 1e-2  # ... unless it is farther than this (a part of the scan the template does not model)
 
 
+PRIORS = ("laplacian", "deformation")
+# The deformation prior's pull of each triangle's deformation gradient to the identity, relative to the pull
+# of neighbouring gradients to each other. Chosen at stop 24 on two ICT heads that are no benchmark target
+# (clean_neutral_100, clean_expr_100) from their SR results: face correspondence after register()'s ICP
+# 0.003 / 0.01 / 0.03 / 0.1 / 0.3: 1.357 / 1.259 / 1.198 / 1.251 / 1.381 mm (the Laplacian prior 1.448).
+IDENTITY_WEIGHT = 0.03
+
+
 def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: int = 12,
                  stiffness=(30.0, 1.0), exclude_faces: np.ndarray | None = None,
-                 cover: tuple[np.ndarray, np.ndarray] | None = None, point_weight: float | None = None) -> np.ndarray:
+                 cover: tuple[np.ndarray, np.ndarray] | None = None, point_weight: float | None = None,
+                 prior: str = "laplacian", identity_weight: float = IDENTITY_WEIGHT) -> np.ndarray:
     """Non-rigid ICP of the template skin ``x`` (Vs, 3) onto a surface (``proj``: a surface
     projector, in the template frame), its vertices ``ids`` pulled to their closest points.
 
@@ -35,9 +44,15 @@ def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: 
     d_v)^2 + b |d_v|^2)`` with ``n_v`` the surface's normal at ``c_v`` (point-to-plane): a move
     along the surface costs b of what it costs point-to-point, so the prior sets where the vertex
     lies on it.
+    ``prior``: "laplacian" is the above; "deformation" replaces ``|L (x - x_rest)|^2`` by the
+    deformation-gradient prior of Sumner & Popovic (2004) (:func:`deformation_prior`): the
+    gradients of adjacent triangles alike, each pulled to the identity by ``identity_weight``. A
+    similarity of the template costs it nothing but that pull, where the Laplacian prior charges
+    each vertex its turned and scaled Laplacian coordinate; so, free to slide along the scan, the
+    skin drifts less from where a correspondence that changes the head's shape smoothly puts it.
     Returns the deformed skin.
     """
-    from scipy.sparse import diags
+    from scipy.sparse import csr_matrix, diags, hstack
     from scipy.sparse.linalg import factorized
 
     from sphear_core.geometry.data import skin_adjacency
@@ -46,11 +61,26 @@ def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: 
 
     faces = template.faces[template.skin_faces]
     n = template.n_skin_vertices
-    A = skin_adjacency(faces, n)
-    deg = np.asarray(A.sum(1)).ravel()
-    L = (diags(deg) - A).tocsr()
     x0 = template.vertices[:n].astype(np.float64)
-    LtL = (L.T @ L).tocsr()  # the prior's operator, the same every round
+    good = not isinstance(identity_weight, bool) and isinstance(identity_weight, (int, float))
+    if prior == "deformation" and not (good and np.isfinite(identity_weight) and identity_weight >= 0):
+        raise InputError(f"identity_weight must be a number >= 0, got {identity_weight!r}")
+    if prior == "laplacian":
+        A = skin_adjacency(faces, n)
+        L = (diags(np.asarray(A.sum(1)).ravel()) - A).tocsr()
+        Q, z0 = (L.T @ L).tocsr(), x0  # the prior's operator and rest, the same every round
+
+        def unknowns(v):
+            return v
+    elif prior == "deformation":
+        Q, z0 = deformation_prior(x0, faces, identity_weight)
+
+        def unknowns(v):  # the skin and each triangle's fourth vertex
+            return np.concatenate([v, _fourth_vertices(v, faces)])
+    else:
+        raise InputError(f"prior must be one of {PRIORS}, got {prior!r}")
+    N = len(z0)  # unknowns: the skin's n vertices first, then any the prior adds
+    z = unknowns(np.asarray(x, np.float64))
     if point_weight is not None:
         try:
             ok = not isinstance(point_weight, bool) and np.isfinite(float(point_weight)) and float(point_weight) >= 0
@@ -63,46 +93,106 @@ def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: 
 
         surface_normals = face_normals(proj.vertices, proj.faces)
     else:
-        prior_rhs = L.T @ (L @ x0)
+        prior_rhs = Q @ z0
     if cover is not None:
         inside = np.zeros(n, bool)
         inside[ids] = True
         outer_F = faces[inside[faces].all(1)]
         interior = ~_border_faces(outer_F, n)  # outer-skin faces off its border (neck, openings)
+    reuse: dict = {}  # the point-to-plane rounds' preconditioner
     for it in range(iterations):
         lam = stiffness[0] * (stiffness[1] / stiffness[0]) ** (it / max(iterations - 1, 1))
+        x = z[:n]
         nrm = vertex_normals(x, faces)
         cp, f, _, dist = proj.project(x[ids], nrm[ids], min_cos=0.2)
         gate = dist < max(0.02, 3.0 * np.median(dist))
         if exclude_faces is not None:
             gate &= ~exclude_faces[f]
         C, points = _coverage_rows(x, outer_F, interior, *cover) if cover is not None else (None, None)
+        if C is not None and N > n:
+            C = hstack([C, csr_matrix((C.shape[0], N - n))]).tocsr()
         if point_weight is None:
-            w = np.zeros(n)
+            w = np.zeros(N)
             w[ids[gate]] = 1.0
-            target = x.copy()
+            target = z.copy()
             target[ids] = cp
-            M = diags(w + 1e-3) + lam * LtL
-            rhs = w[:, None] * target + 1e-3 * x + lam * prior_rhs
+            M = diags(w + 1e-3) + lam * Q
+            rhs = w[:, None] * target + 1e-3 * z + lam * prior_rhs
             if C is not None:
                 M = M + C.T @ C
                 rhs = rhs + C.T @ points
             solve = factorized(M.tocsc())
-            x = np.stack([solve(rhs[:, k]) for k in range(3)], 1)
+            z = np.stack([solve(rhs[:, k]) for k in range(3)], 1)
         else:
-            x = _plane_step(x, x0, LtL, lam, ids[gate], cp[gate], surface_normals[f[gate]], point_weight, C, points)
-    return x
+            z = _plane_step(z, z0, Q, lam, ids[gate], cp[gate], surface_normals[f[gate]], point_weight, C, points,
+                            reuse=reuse)
+    return z[:n]
+
+
+def _fourth_vertices(x: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(F, 3) each triangle's fourth vertex off its first, along its normal, as far as the square
+    root of twice its area (Sumner & Popovic 2004), so that a similarity maps it as the triangle."""
+    e1, e2 = x[faces[:, 1]] - x[faces[:, 0]], x[faces[:, 2]] - x[faces[:, 0]]
+    c = np.cross(e1, e2)
+    return x[faces[:, 0]] + c / np.sqrt(np.maximum(np.linalg.norm(c, axis=1, keepdims=True), 1e-20))
+
+
+def deformation_prior(x0: np.ndarray, faces: np.ndarray, identity_weight: float = IDENTITY_WEIGHT):
+    """The deformation-gradient prior of :func:`nricp_deform` on a triangle mesh at rest (``x0``
+    (n, 3), ``faces`` (F, 3)): ``(Q, z0)``, Q the (n + F, n + F) sparse matrix of the quadratic
+    form ``z^T Q z`` over the vertices and the triangles' fourth vertices (z, per coordinate: the
+    gradients decouple by coordinate) and z0 its rest. The form sums, over triangle pairs that share
+    an edge, ``|F_s - F_t|^2`` (F_t = the 3 x 3 gradient of triangle t's affine map from rest,
+    fourth vertex included), plus ``identity_weight * |F_t - I|^2`` over the triangles, each term
+    scaled by the squared mean side (root of twice the area) of its triangles, so that it is in
+    square metres as the data term is; ``Q z0`` is its linear term (the form is least at the rest)."""
+    from scipy.sparse import coo_matrix, diags, vstack
+
+    faces = np.asarray(faces, np.int64)
+    n, m = len(x0), len(faces)
+    v4 = _fourth_vertices(x0, faces)
+    E = np.stack([x0[faces[:, 1]] - x0[faces[:, 0]], x0[faces[:, 2]] - x0[faces[:, 0]], v4 - x0[faces[:, 0]]], 2)
+    det = np.linalg.det(E)
+    if not np.all(np.abs(det) > 1e-30):
+        raise InputError(f"the deformation prior needs triangles of non-zero area; {int((np.abs(det) <= 1e-30).sum())} "
+                         "of the template's skin faces have none")
+    Ei = np.linalg.inv(E)
+    cols = np.stack([faces[:, 0], faces[:, 1], faces[:, 2], n + np.arange(m)], 1).ravel()
+    rows = np.repeat(np.arange(m), 4)
+    # D[j] @ z (per coordinate k) is column j of every triangle's gradient, row k
+    D = [coo_matrix((np.stack([-Ei[:, :, j].sum(1), Ei[:, 0, j], Ei[:, 1, j], Ei[:, 2, j]], 1).ravel(),
+                     (rows, cols)), shape=(m, n + m)).tocsr() for j in range(3)]
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    t = np.tile(np.arange(m), 3)
+    e.sort(1)
+    order = np.argsort(e[:, 0] * (n + 1) + e[:, 1], kind="stable")
+    key = (e[:, 0] * (n + 1) + e[:, 1])[order]
+    same = key[1:] == key[:-1]
+    a, b = t[order][:-1][same], t[order][1:][same]  # triangles that share an edge
+    h = np.sqrt(np.linalg.norm(np.cross(E[:, :, 0], E[:, :, 1]), axis=1))
+    hp = 0.5 * (h[a] + h[b])
+    k = len(a)
+    diff = coo_matrix((np.concatenate([hp, -hp]), (np.tile(np.arange(k), 2), np.concatenate([a, b]))),
+                      shape=(k, m)).tocsr()
+    S = vstack([diff @ d for d in D]).tocsr()
+    Id = vstack([diags(h) @ d for d in D]).tocsr()
+    Q = (S.T @ S + float(identity_weight) * (Id.T @ Id)).tocsr()
+    return Q, np.concatenate([np.asarray(x0, np.float64), v4])
 
 
 def _plane_step(x, x0, LtL, lam, v, c, normals, point_weight, C, points, *, rtol: float = 1e-10,
-                max_rounds: int = 1000):
-    """One round of :func:`nricp_deform` with the point-to-plane data term. Each pulled vertex's
+                max_rounds: int = 1000, reuse: dict | None = None):
+    """One round of :func:`nricp_deform` with the point-to-plane data term, over its unknowns ``x``
+    (the skin, then any the prior adds), ``LtL`` the prior's operator and ``x0`` its rest. Each pulled vertex's
     3 x 3 block ``n n^T + b I`` couples its coordinates, so the system is solved by conjugate
     gradients from the current skin, preconditioned by the per-coordinate system with the block
     replaced by its mean eigenvalue (a factorisation of the size point-to-point uses; the prior,
-    which dominates, is exact in it). Relative residual ``rtol``."""
+    which dominates, is exact in it). Relative residual ``rtol``. ``reuse``: a dict kept across
+    rounds; the factorisation it holds is used as the preconditioner while the stiffness is within
+    a quarter of the one it was made at (a preconditioner need not be exact: the pulled vertices and
+    the coverage rows change from round to round anyway), else it is made anew and kept there."""
     from scipy.sparse import diags
-    from scipy.sparse.linalg import factorized
+    from scipy.sparse.linalg import splu
 
     n = len(x)
     K = 1e-3 * diags(np.ones(n)) + lam * LtL
@@ -120,12 +210,12 @@ def _plane_step(x, x0, LtL, lam, v, c, normals, point_weight, C, points, *, rtol
         out[v] += block(X[v])
         return out
 
-    mean = np.zeros(n)
-    mean[v] = (1.0 + 3.0 * point_weight) / 3.0
-    solve = factorized((K + diags(mean)).tocsc())
-
-    def precondition(R):
-        return np.stack([solve(R[:, k]) for k in range(3)], 1)
+    reuse = {} if reuse is None else reuse
+    if "solve" not in reuse or abs(lam - reuse["lam"]) > 0.25 * reuse["lam"]:
+        mean = np.zeros(n)
+        mean[v] = (1.0 + 3.0 * point_weight) / 3.0
+        reuse.update(solve=splu((K + diags(mean)).tocsc()).solve, lam=lam)
+    precondition = reuse["solve"]  # all three coordinates at once
 
     X = x.copy()
     r = rhs - apply(X)

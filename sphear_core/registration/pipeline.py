@@ -45,6 +45,13 @@ REFINE_STIFFNESS = (30.0, 20.0)
 # of the MakeHuman targets above; on the 30 ICT targets the face correspondence went 2.282 -> 1.957
 # mm, lower on 24 (docs/registration.md, benchmarks/results/registration/icp_data_term/).
 REFINE_POINT_WEIGHT = 0.1
+# The ICP's prior (nricp_deform's prior): "laplacian" (until stop 23) penalises the change of the template's
+# uniform Laplacian coordinates, which a turned or rescaled patch changes, so the skin, free to slide along
+# the scan, drifts to where that is least: started from the ground truth it ends 1.50 mm from it on
+# clean_neutral_00. "deformation" (since stop 24) is the deformation-gradient prior (Sumner & Popovic 2004),
+# which a similarity leaves alike: 1.32 mm from the ground truth there (identity weight 0.01). On the 10 clean ICT
+# benchmark targets, not tuned on: 1.75 / 2.04 -> 1.34 / 1.90 mm, neutral / expressions (docs/registration.md).
+REFINE_PRIOR = "deformation"
 COVER_POINTS = 65536  # scan points at most that the ICP's coverage term looks at (refine_nricp)
 TEXTURE_MAX_SIDE = 2048  # larger scan textures are box-filtered down for the landmark renders (512 px views)
 MAX_TRAIN_FACES = 2_000_000  # larger scans are subsampled to a point set for training
@@ -611,7 +618,8 @@ def project_registration(template, vertices, scan_V, scan_F, **options):
 
 def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10000, seed: int = 0,
              device="cpu", refine_landmarks="snap", template_landmarks="auto", prior="default",
-             project="scan", refine_iterations: int = REFINE_ITERATIONS, progress_callback=None, name: str = "scan",
+             project="scan", refine_iterations: int = REFINE_ITERATIONS, refine_prior: str = REFINE_PRIOR,
+             progress_callback=None, name: str = "scan",
              colors: ScanColors | None = None, stage_callback=None, orientation: str = "auto",
              units: str = "auto", landmark_correction: bool = True, **train_options) -> Registration:
     """Register the template's skin to a scan.
@@ -645,8 +653,10 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
     non-rigid ICP (:func:`refine_nricp`, point-to-plane) run from the registration before the
     projection: the embedding gives the global correspondence, the ICP takes out its local folds
     and blur. On the benchmark's clean ICT targets this lowers the face correspondence error from
-    ~3.1 to ~1.9 mm and scan-to-template from ~0.4 to ~0.1 mm. ``refine_iterations=0, project="none"`` gives the
-    paper's ``R = g(f(V_t, c_t), c_s)`` unchanged.
+    ~2.5 / 2.9 to ~1.3 / 1.9 mm (neutral / expressions) and scan-to-template from ~0.4 to ~0.1
+    mm. ``refine_iterations=0, project="none"`` gives the paper's ``R = g(f(V_t, c_t), c_s)``
+    unchanged. ``refine_prior`` (default :data:`REFINE_PRIOR`): the ICP's smoothness prior,
+    "deformation" or "laplacian" (:func:`.nricp.nricp_deform`).
     ``progress_callback(step, steps, losses)`` follows the training; ``stage_callback(text)`` is
     told each stage as it starts ("checking the scan", "landmarks: ...", "training", "non-rigid
     ICP", "projection onto the scan", "metrics"), and ``metrics["stage_seconds"]`` records them.
@@ -677,6 +687,7 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
     if orientation not in ORIENTATIONS:
         raise InputError(f"orientation must be one of {ORIENTATIONS}, got {orientation!r}")
     _check_refine_iterations(refine_iterations)  # before the training, not after it
+    _check_refine_prior(refine_prior)
     stages = _Stages(stage_callback)
     stages.start("checking the scan")
     tpl = template or default_template()
@@ -766,7 +777,7 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
     if refine_iterations:
         stages.start("non-rigid ICP")
         R_outer = refine_nricp(tpl, outer_ids, extend_into_sockets(tpl, outer_ids, R_outer), V, F, sim,
-                               iterations=refine_iterations)[outer_ids]
+                               iterations=refine_iterations, prior=refine_prior)[outer_ids]
     if project == "scan":
         stages.start("projection onto the scan")
         R_outer, proj_report = project_onto_scan(R_outer, outer_F, V, F)
@@ -785,6 +796,7 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
         "projection": proj_report.to_dict() if proj_report is not None else None,
         "refine_iterations": int(refine_iterations),
         "refine_stiffness": list(REFINE_STIFFNESS), "refine_point_weight": REFINE_POINT_WEIGHT,
+        "refine_prior": refine_prior,
         "scan_report": {k: v for k, v in rep.__dict__.items()},
         "template_hash": tpl.hash,
     }
@@ -816,9 +828,16 @@ def _check_refine_iterations(n) -> None:
         raise InputError(f"refine_iterations must be an integer >= 0, got {n!r}")
 
 
+def _check_refine_prior(prior) -> None:
+    from sphear_core.registration.nricp import PRIORS
+
+    if prior not in PRIORS:
+        raise InputError(f"refine_prior must be one of {PRIORS}, got {prior!r}")
+
+
 def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int = REFINE_ITERATIONS,
                  stiffness=REFINE_STIFFNESS, cover: bool = True, cover_points: int | None = None,
-                 point_weight: float | None = REFINE_POINT_WEIGHT) -> np.ndarray:
+                 point_weight: float | None = REFINE_POINT_WEIGHT, prior: str = REFINE_PRIOR) -> np.ndarray:
     """Non-rigid ICP of a registration ``R`` (template vertices in scan coordinates) onto the scan.
 
     In the template frame (``sim``: scan -> template), the outer skin ``outer_ids`` is pulled to
@@ -830,7 +849,9 @@ def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int
     most ``cover_points`` of them (default :data:`COVER_POINTS`). ``point_weight`` (default
     :data:`REFINE_POINT_WEIGHT`): the skin is pulled to the scan's tangent planes there, free to
     slide along them (:func:`~sphear_core.registration.nricp.nricp_deform`); None pulls it to the
-    closest points themselves. Returns the refined skin vertices in scan coordinates.
+    closest points themselves. ``prior`` (default :data:`REFINE_PRIOR`): the smoothness prior,
+    "deformation" (deformation gradients) or "laplacian" (the template's Laplacian coordinates).
+    Returns the refined skin vertices in scan coordinates.
     """
     from sphear_core.ops.proximity import ExactSurfaceProjector
     from sphear_core.ops.topology import vertex_normals
@@ -839,6 +860,7 @@ def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int
 
     ns = template.n_skin_vertices
     _check_refine_iterations(iterations)
+    _check_refine_prior(prior)
     stiff = np.asarray(stiffness, np.float64) if np.ndim(stiffness) == 1 else np.zeros(0)
     if stiff.shape != (2,) or not np.all(np.isfinite(stiff) & (stiff > 0)):
         raise InputError(f"stiffness must be two positive numbers (first round, last round), got {stiffness!r}")
@@ -861,7 +883,7 @@ def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int
         pts = (V[pick], vertex_normals(V, scan_F)[pick])
     x = nricp_deform(template, proj, sim.apply(np.asarray(R, np.float64)[:ns]), np.asarray(outer_ids),
                      iterations=iterations, stiffness=tuple(stiff), exclude_faces=border, cover=pts,
-                     point_weight=point_weight)
+                     point_weight=point_weight, prior=prior)
     return sim.invert(x)
 
 
