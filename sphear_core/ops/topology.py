@@ -25,6 +25,19 @@ def unique_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.stack([keys // n, keys % n], axis=1), counts
 
 
+def face_pairs(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Faces of ``faces (F, 3)`` that share an edge: ``(edges (P, 2) sorted vertex pairs, first (P,),
+    second (P,) face indices)``, in the order of the edges; an edge of k faces gives its k - 1
+    consecutive pairs."""
+    f = np.asarray(faces, np.int64)
+    key = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    fid = np.tile(np.arange(len(f)), 3)
+    order = np.lexsort((key[:, 1], key[:, 0]))
+    key, fid = key[order], fid[order]
+    same = np.nonzero(np.all(key[:-1] == key[1:], axis=1))[0]
+    return key[same], fid[same], fid[same + 1]
+
+
 def component_labels(edges: np.ndarray, n: int) -> np.ndarray:
     """Connected components of a graph on ``n`` nodes with ``edges`` (E, 2): per node, the
     smallest node id of its component (NumPy only: hooking roots to the smaller root and pointer

@@ -69,18 +69,13 @@ def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: 
         A = skin_adjacency(faces, n)
         L = (diags(np.asarray(A.sum(1)).ravel()) - A).tocsr()
         Q, z0 = (L.T @ L).tocsr(), x0  # the prior's operator and rest, the same every round
-
-        def unknowns(v):
-            return v
+        z = np.asarray(x, np.float64)
     elif prior == "deformation":
         Q, z0 = deformation_prior(x0, faces, identity_weight)
-
-        def unknowns(v):  # the skin and each triangle's fourth vertex
-            return np.concatenate([v, _fourth_vertices(v, faces)])
+        z = np.concatenate([x, _fourth_vertices(np.asarray(x, np.float64), faces)])  # each triangle's fourth vertex
     else:
         raise InputError(f"prior must be one of {PRIORS}, got {prior!r}")
     N = len(z0)  # unknowns: the skin's n vertices first, then any the prior adds
-    z = unknowns(np.asarray(x, np.float64))
     if point_weight is not None:
         try:
             ok = not isinstance(point_weight, bool) and np.isfinite(float(point_weight)) and float(point_weight) >= 0
@@ -148,6 +143,8 @@ def deformation_prior(x0: np.ndarray, faces: np.ndarray, identity_weight: float 
     square metres as the data term is; ``Q z0`` is its linear term (the form is least at the rest)."""
     from scipy.sparse import coo_matrix, diags, vstack
 
+    from sphear_core.ops.topology import face_pairs
+
     faces = np.asarray(faces, np.int64)
     n, m = len(x0), len(faces)
     v4 = _fourth_vertices(x0, faces)
@@ -162,13 +159,7 @@ def deformation_prior(x0: np.ndarray, faces: np.ndarray, identity_weight: float 
     # D[j] @ z (per coordinate k) is column j of every triangle's gradient, row k
     D = [coo_matrix((np.stack([-Ei[:, :, j].sum(1), Ei[:, 0, j], Ei[:, 1, j], Ei[:, 2, j]], 1).ravel(),
                      (rows, cols)), shape=(m, n + m)).tocsr() for j in range(3)]
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    t = np.tile(np.arange(m), 3)
-    e.sort(1)
-    order = np.argsort(e[:, 0] * (n + 1) + e[:, 1], kind="stable")
-    key = (e[:, 0] * (n + 1) + e[:, 1])[order]
-    same = key[1:] == key[:-1]
-    a, b = t[order][:-1][same], t[order][1:][same]  # triangles that share an edge
+    _, a, b = face_pairs(faces)  # triangles that share an edge
     h = np.sqrt(np.linalg.norm(np.cross(E[:, :, 0], E[:, :, 1]), axis=1))
     hp = 0.5 * (h[a] + h[b])
     k = len(a)

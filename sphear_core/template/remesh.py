@@ -38,19 +38,14 @@ class RemeshResult:
 def feature_edges_between_labels(faces: np.ndarray, face_label: np.ndarray,
                                  ignore_pairs: set[tuple[int, int]] = frozenset()) -> np.ndarray:
     """Edges (E, 2) shared by two faces with different labels, except label pairs in ``ignore_pairs``."""
-    f = np.asarray(faces, np.int64)
-    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    fid = np.tile(np.arange(len(f)), 3)
-    key = np.sort(e, axis=1)
-    order = np.lexsort((key[:, 1], key[:, 0]))
-    key, fid = key[order], fid[order]
-    same = np.all(key[:-1] == key[1:], axis=1)
-    first = np.nonzero(same)[0]
-    la, lb = face_label[fid[first]], face_label[fid[first + 1]]
+    from sphear_core.ops.topology import face_pairs
+
+    edges, fa, fb = face_pairs(faces)
+    la, lb = face_label[fa], face_label[fb]
     mask = la != lb
     for a, b in ignore_pairs:
         mask &= ~(((la == a) & (lb == b)) | ((la == b) & (lb == a)))
-    return key[first[mask]]
+    return edges[mask]
 
 
 def _remesh(V, F, h, features, iterations, keep=None):
