@@ -41,7 +41,13 @@ sys.path.insert(0, str(ROOT))
 from sphear_core.landmarks.multiview import LANDMARK_LIGHTS  # noqa: E402
 from sphear_core.ops.proximity import ExactSurfaceProjector as SurfaceProjector  # noqa: E402
 from sphear_core.registration import baselines  # noqa: E402
-from sphear_core.registration.pipeline import ADAPTIVE_SAMPLING, LR_WARMUP_MAX, W_DEF  # noqa: E402
+from sphear_core.registration.pipeline import (  # noqa: E402
+    ADAPTIVE_SAMPLING,
+    LR_WARMUP_MAX,
+    REFINE_LANDMARK_GROUPS,
+    REFINE_LANDMARK_WEIGHT,
+    W_DEF,
+)
 from sphear_core.registration.synthetic import make_mh_target, make_target  # noqa: E402
 from sphear_core.template.sources import load_ict  # noqa: E402
 from sphear_core.template.template import load_template  # noqa: E402
@@ -175,8 +181,23 @@ def run_target(template, ict, idx, variant, expression, args, cache: Path) -> di
         if add and not missing:
             tgt = _target(template, ict, idx, variant, expression, name)
             R = np.load(cache / f"{name}_sr.npy").astype(np.float64)
+            marks = None
+            if "sr_refine" in add and args.refine_landmark_weight > 0:
+                saved = cache / f"{name}_landmarks.npy"
+                if saved.is_file():
+                    P = np.load(saved)
+                else:  # cached before the landmarks were saved: found again (the same seed, the same points)
+                    P, _, face, bary = _scan_landmarks(template, tgt, args, _seed(idx, variant, expression))
+                    err = np.linalg.norm(P[:468] - gt_landmarks(template, tgt, face, bary)[:468], axis=1) * 1e3
+                    was = np.asarray(done["methods"]["sr"]["landmark_per_point_mm"], np.float64)
+                    same = np.allclose(np.nan_to_num(err, nan=-1.0), was, atol=1e-3)
+                    print(f"  {name}: landmarks found again, {'the same' if same else 'NOT the same'} as the SR "
+                          f"run's (mean error {np.nanmean(err):.3f} against {np.mean(was[was >= 0]):.3f} mm)", flush=True)
+                    np.save(saved, P)
+                marks = _icp_landmarks(template, args, P)
             for m in add:
-                done["methods"][m] = _derived(m, template, R, tgt, done["methods"]["sr"])
+                done["methods"][m] = _derived(m, template, R, tgt, done["methods"]["sr"], marks,
+                                              args.refine_landmark_weight)
                 print(f"  {name} {m:10s} corr(face) {done['methods'][m]['corr_face_mean']:.3f} mm", flush=True)
             _write_json(out, done)
             return done
@@ -216,39 +237,47 @@ def _target(template, ict, idx, variant, expression, name):
     return make_target(ict, template, rng, name=name, expression=expression, variant=variant)
 
 
-def refine_sr(template, R_sr, tgt, *, cover: bool = True, cover_points: int | None = None) -> np.ndarray:
+def refine_sr(template, R_sr, tgt, *, cover: bool = True, cover_points: int | None = None, landmarks=None,
+              landmark_weight: float | None = None) -> np.ndarray:
     """The SR result refined by register()'s non-rigid ICP (``cover``: its coverage term), in the
     template frame of the SR result's Procrustes fit to the template instead of register's
-    landmark similarity (``cover_points``: the term's scan points, default register()'s). Returns
-    the template vertices, not yet projected onto the scan."""
+    landmark similarity (``cover_points``: the term's scan points, default register()'s;
+    ``landmarks``, ``landmark_weight``: its landmark term, as refine_nricp takes them, weight
+    default register()'s). Returns the template vertices, not yet projected onto the scan."""
     from sphear_core.registration.baselines import landmark_procrustes
-    from sphear_core.registration.pipeline import REFINE_ITERATIONS, refine_nricp
+    from sphear_core.registration.pipeline import REFINE_ITERATIONS, REFINE_LANDMARK_WEIGHT, refine_nricp
     from sphear_core.registration.prior import outer_skin
 
     R = np.array(R_sr, np.float64)
     ids, _ = outer_skin(template)
     sim = landmark_procrustes(R[ids], template.vertices.astype(np.float64)[ids])
     R[: template.n_skin_vertices] = refine_nricp(template, ids, R, tgt.vertices, tgt.faces, sim,
-                                                 iterations=REFINE_ITERATIONS, cover=cover, cover_points=cover_points)
+                                                 iterations=REFINE_ITERATIONS, cover=cover, cover_points=cover_points,
+                                                 landmarks=landmarks, landmark_weight=REFINE_LANDMARK_WEIGHT
+                                                 if landmark_weight is None else landmark_weight)
     return R
 
 
-def _derived(method: str, template, R_sr, tgt, sr_metrics: dict) -> dict:
+def _derived(method: str, template, R_sr, tgt, sr_metrics: dict, landmarks=None,
+             landmark_weight: float | None = None) -> dict:
     """Metrics of the SR result projected onto the scan, as register(project="scan") does it
-    (sr_proj), or refined by non-rigid ICP (:func:`refine_sr`) and then projected, as register()
-    does it by default (sr_refine)."""
+    (sr_proj), or refined by non-rigid ICP (:func:`refine_sr`, with the landmark pairs ``landmarks``
+    at ``landmark_weight``) and then projected, as register() does it by default (sr_refine)."""
     from sphear_core.registration.pipeline import project_registration
 
     t0 = time.time()
     R_sr = np.asarray(R_sr, np.float64)
     if method == "sr_refine":
-        R_sr = refine_sr(template, R_sr, tgt)
+        R_sr = refine_sr(template, R_sr, tgt, landmarks=landmarks, landmark_weight=landmark_weight)
     R, rep = project_registration(template, R_sr, tgt.vertices, tgt.faces)
     m = evaluate(template, R, tgt, None, None)
     for k in ("landmark_mean", "landmark_median", "landmark_per_point_mm"):
         m[k] = sr_metrics[k]  # the same landmarks
     m["seconds"] = sr_metrics["seconds"] + time.time() - t0
     m["projection"] = rep.to_dict()
+    if method == "sr_refine":  # what its ICP's landmark term was (a cached result keeps the one it was made with)
+        m["refine_landmarks"] = None if landmarks is None else {
+            "pairs": len(landmarks[0]), "weight": REFINE_LANDMARK_WEIGHT if landmark_weight is None else landmark_weight}
     return m
 
 
@@ -264,31 +293,57 @@ def _write_json(path: Path, obj) -> None:
     os.replace(tmp, path)
 
 
+def _template_side(args) -> str:
+    """The template side of the landmarks (register's template_landmarks) the benchmark's arguments give."""
+    return "facemesh" if args.landmarks == "auto" and args.template_landmarks == "facemesh" else "defined"
+
+
+def _scan_landmarks(template, tgt, args, seed: int):
+    """(P (478, 3), info, face, bary): the scan landmarks every method gets (NaN where not used) and
+    the template points (faces, barycentric) they pair with."""
+    from sphear_core.registration.pipeline import scan_landmarks_auto
+
+    if args.landmarks == "gt":
+        # oracle: the template's defined landmarks through the ground-truth correspondence
+        face, bary = template.landmarks478
+        return gt_landmarks(template, tgt, face, bary), {"source": "ground truth"}, face, bary
+    P, lm_info = scan_landmarks_auto(tgt.vertices, tgt.faces, refine=args.refine, refine_steps=args.refine_steps,
+                                     seed=seed, correction=None if args.no_landmark_correction else "default")
+    if args.template_landmarks != "facemesh":
+        face, bary = template.landmarks478
+        return P, lm_info, face, bary
+    from sphear_core.landmarks.template_facemesh import template_facemesh_landmarks
+
+    lm = template_facemesh_landmarks(template)
+    if not args.all_template_landmarks:
+        lm = lm.reliable(template)  # as register() does
+    return np.where(lm.valid[:, None], P, np.nan), lm_info, lm.face, lm.bary  # the same landmarks for every method
+
+
+def _icp_landmarks(template, args, P):
+    """The ICP's landmark pairs as register() makes them (pipeline.refine_landmark_pairs, the template
+    side that of the other methods), or None when ``--refine-landmark-weight 0`` leaves the term out."""
+    from sphear_core.registration.pipeline import refine_landmark_pairs
+
+    if args.refine_landmark_weight <= 0:
+        return None
+    if _template_side(args) == "defined":
+        return refine_landmark_pairs(template, P)
+    from sphear_core.landmarks.template_facemesh import template_facemesh_landmarks
+
+    lm = template_facemesh_landmarks(template)
+    return refine_landmark_pairs(template, P, lm if args.all_template_landmarks else lm.reliable(template))
+
+
 def _run_target(template, ict, idx, variant, expression, args, name: str, out: Path, done: dict | None = None) -> dict:
     """Compute a target's methods (those not already in ``done``, a cached result being completed)."""
-    from sphear_core.registration.pipeline import register, scan_landmarks_auto
+    from sphear_core.registration.pipeline import register
 
     seed = _seed(idx, variant, expression)
     tgt = _target(template, ict, idx, variant, expression, name)
     t0 = time.time()
-    if args.landmarks == "gt":
-        # oracle: the template's defined landmarks through the ground-truth correspondence
-        face, bary = template.landmarks478
-        P, lm_info = gt_landmarks(template, tgt, face, bary), {"source": "ground truth"}
-    else:
-        P, lm_info = scan_landmarks_auto(tgt.vertices, tgt.faces, refine=args.refine,
-                                         refine_steps=args.refine_steps, seed=seed,
-                                         correction=None if args.no_landmark_correction else "default")
-        if args.template_landmarks == "facemesh":
-            from sphear_core.landmarks.template_facemesh import template_facemesh_landmarks
-
-            lm = template_facemesh_landmarks(template)
-            if not args.all_template_landmarks:
-                lm = lm.reliable(template)  # as register() does
-            face, bary = lm.face, lm.bary
-            P = np.where(lm.valid[:, None], P, np.nan)  # the same landmarks for every method
-        else:
-            face, bary = template.landmarks478
+    P, lm_info, face, bary = _scan_landmarks(template, tgt, args, seed)
+    np.save(out.with_name(f"{name}_landmarks.npy"), P)  # for derived methods added later
     t_lm = time.time() - t0
     lm_info["lights"] = LANDMARK_LIGHTS
     if args.drop_landmarks:  # left out for every method (an ablation of the landmark groups)
@@ -317,8 +372,7 @@ def _run_target(template, ict, idx, variant, expression, args, name: str, out: P
             reg = register(tgt.vertices, tgt.faces, landmarks=P, steps=args.steps, seed=seed, project="none",
                            refine_iterations=0,
                            prior=None if args.no_prior else "default", w_def=args.w_def, **_sr_options(args),
-                           template_landmarks="facemesh" if args.landmarks == "auto"
-                           and args.template_landmarks == "facemesh" else "defined")
+                           template_landmarks=_template_side(args))
             R = reg.vertices
         elif method == "procrustes":
             R = baselines.procrustes_only(tV[:n_skin], skin_F, face[:468], bary[:468], Pm[:468])
@@ -335,7 +389,8 @@ def _run_target(template, ict, idx, variant, expression, args, name: str, out: P
         if method == "sr":
             for d in DERIVED:
                 if d in args.methods:
-                    result["methods"][d] = _derived(d, template, R, tgt, m)
+                    result["methods"][d] = _derived(d, template, R, tgt, m, _icp_landmarks(template, args, P),
+                                                    args.refine_landmark_weight)
     _write_json(out, result)
     return result
 
@@ -402,6 +457,9 @@ def main(argv=None) -> int:
     ap.add_argument("--refine-steps", type=int, default=1000, help="A.1 embedding steps for --refine embedding")
     ap.add_argument("--w-def", type=float, default=W_DEF,
                     help=f"SR deformation-smoothness weight (train.py; default register()'s, {W_DEF}; 0 = paper)")
+    ap.add_argument("--refine-landmark-weight", type=float, default=REFINE_LANDMARK_WEIGHT,
+                    help="the ICP's landmark term (sr_refine; default register()'s, "
+                         f"{REFINE_LANDMARK_WEIGHT}; 0 leaves it out)")
     ap.add_argument("--no-prior", action="store_true", help="train from scratch (the paper's setting)")
     ap.add_argument("--adaptive", type=float, default=None,
                     help=f"SR error-driven sampling fraction (default: register()'s, {ADAPTIVE_SAMPLING}; 0 = paper)")
@@ -552,6 +610,7 @@ def main(argv=None) -> int:
             ", ".join(f"{k} {v:.2f}" for k, v in groups.items())))
     meta = {"steps": args.steps, "refine": args.refine, "landmarks": args.landmarks,
             "template_landmarks": args.template_landmarks, "w_def": args.w_def,
+            "refine_landmarks": {"groups": list(REFINE_LANDMARK_GROUPS), "weight": args.refine_landmark_weight},
             "template_landmark_max_offset_mm": None if args.all_template_landmarks else 10.0,
             "refine_steps": args.refine_steps, "prior": not args.no_prior,
             "dropped_landmark_groups": args.drop_landmarks, "first_target": args.start,

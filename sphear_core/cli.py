@@ -142,7 +142,8 @@ def cmd_register(args) -> int:
               refine_landmarks="none" if args.no_refine else args.refine,
               template_landmarks=args.template_landmarks, project=args.project, orientation=args.orientation,
               units=args.units,
-              refine_iterations=args.refine_iterations, refine_prior=args.refine_prior, use_colors=args.colors,
+              refine_iterations=args.refine_iterations, refine_prior=args.refine_prior,
+              refine_landmark_weight=args.refine_landmark_weight, use_colors=args.colors,
               landmark_correction=not args.no_landmark_correction)
     if args.adaptive is not None:
         kw["adaptive_sampling"] = args.adaptive
@@ -197,6 +198,7 @@ def build_parser() -> argparse.ArgumentParser:
         ADAPTIVE_SAMPLING,
         LR_WARMUP_MAX,
         REFINE_ITERATIONS,
+        REFINE_LANDMARK_WEIGHT,
         REFINE_PRIOR,
     )
 
@@ -269,6 +271,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--refine-prior", choices=PRIORS, default=REFINE_PRIOR,
                    help=f"the non-rigid ICP's smoothness prior (default {REFINE_PRIOR}): alike deformation gradients "
                         "of neighbouring triangles, or the template's uniform-Laplacian coordinates (the older default)")
+    p.add_argument("--refine-landmark-weight", type=float, default=REFINE_LANDMARK_WEIGHT,
+                   help=f"weight of the non-rigid ICP's pull of the template's lips landmarks to the scan's (default "
+                        f"{REFINE_LANDMARK_WEIGHT}; a skin vertex's pull to the scan is 1; 0 leaves it out)")
     p.add_argument("--adaptive", type=float, default=None,
                    help=f"fraction of each step's surface samples drawn where the error is (default "
                         f"{ADAPTIVE_SAMPLING}; not in the paper, 0 = its plain area-uniform sampling)")

@@ -530,6 +530,56 @@ def test_nricp_refinement_slides_a_registration_back_along_the_surface(template)
             nricp_deform(template, onto, rest, ids, iterations=1, point_weight=bad)
 
 
+def test_nricp_landmark_term_places_the_lips_where_the_closest_points_cannot(template):
+    """The scan is the template itself with its lips moved about 3 mm down along the surface (a
+    subdivided template, so every vertex is still on it): the closest points hold the skin where it
+    is, and only the landmark term (the lips' landmarks pulled to where they are on the moved copy)
+    moves the lips after them; the rest of the face stays. Bad landmarks are refused by name."""
+    import trimesh
+
+    from sphear_core.ops.proximity import ExactSurfaceProjector
+    from sphear_core.registration.baselines import Similarity
+    from sphear_core.registration.pipeline import refine_landmark_pairs, refine_nricp
+    from sphear_core.registration.prior import outer_skin
+
+    ns = template.n_skin_vertices
+    rest = template.vertices[:ns].astype(np.float64)
+    ids, _ = outer_skin(template)
+    S, G = trimesh.remesh.subdivide(rest, template.faces[template.skin_faces])
+    lips = template.vertex_part[:ns] == template.part_id("lips")
+    mouth = rest[lips].mean(0)
+    near = np.exp(-(np.linalg.norm(rest - mouth, axis=1) / 0.02) ** 2)
+    moved = ExactSurfaceProjector(S, G).project(rest + 0.005 * near[:, None] * np.array([0.0, -1.0, 0.0]))[0]
+    full = template.vertices.astype(np.float64).copy()
+    full[:ns] = moved
+    marks = refine_landmark_pairs(template, template.landmark_points(full, "478"))
+    assert len(marks[0]) == len(template.landmark_groups["lips"])
+    sim = Similarity(1.0, np.eye(3), np.zeros(3))
+    start = np.linalg.norm(rest - moved, axis=1)[lips].mean()
+    err = {}
+    for w in (0.0, 3.0, 30.0):  # none, weaker and stronger than register()'s 10; 4 of its 30 rounds
+        out = refine_nricp(template, ids, rest, S, G, sim, iterations=4, landmarks=marks, landmark_weight=w)
+        err[w] = np.linalg.norm(out - moved, axis=1)
+    lip = {w: e[lips].mean() for w, e in err.items()}
+    assert start > 2e-3 and lip[0.0] > 0.95 * start, (start, lip)  # 3.0 mm: the closest points hold the lips
+    assert lip[30.0] < lip[3.0] < 0.8 * start and lip[30.0] < 0.6 * start, (start, lip)  # 2.3 and 1.6 mm
+    far = near < 1e-3
+    assert err[30.0][far].mean() < 2e-4  # the rest of the head is not dragged along
+    for bad, what in (((marks[0], marks[1]), "landmarks must be"), ((marks[0] + 10**7, *marks[1:]), "face must be"),
+                      ((marks[0], marks[1][:3], marks[2]), "landmark bary")):
+        with pytest.raises(InputError, match=what):
+            refine_nricp(template, ids, rest, S, G, sim, iterations=1, landmarks=bad)
+    for w in (-1.0, np.nan, "3", True):
+        with pytest.raises(InputError, match="landmark_weight must be a number"):
+            refine_nricp(template, ids, rest, S, G, sim, iterations=1, landmarks=marks, landmark_weight=w)
+    with pytest.raises(InputError, match="landmarks"):
+        refine_landmark_pairs(template, np.zeros((468, 3)))
+    # a landmark the scan lacks (NaN) is left out, not pulled anywhere
+    P = template.landmark_points(full, "478")
+    P[template.landmark_groups["lips"][:5]] = np.nan
+    assert len(refine_landmark_pairs(template, P)[0]) == len(marks[0]) - 5
+
+
 def test_deformation_prior_leaves_similarities_alike_and_charges_a_bend():
     """The deformation-gradient prior's form (z - z0)^T Q (z - z0): nothing for a moved copy, only
     the identity pull for a turned and scaled one, and much more for a bend of the same size."""
@@ -597,6 +647,9 @@ def test_register_refuses_bad_refine_iterations_before_training(template):
     for bad in (-1, 2.5, True):
         with pytest.raises(InputError, match="refine_iterations"):
             register(V, F, template=template, landmarks=np.zeros((478, 3)), refine_iterations=bad, steps=1)
+    for bad in (-1.0, np.nan, "3"):
+        with pytest.raises(InputError, match="refine_landmark_weight"):
+            register(V, F, template=template, landmarks=np.zeros((478, 3)), refine_landmark_weight=bad, steps=1)
 
 
 def test_register_trains_with_its_documented_defaults_and_takes_overrides(template):
@@ -618,6 +671,13 @@ def test_register_trains_with_its_documented_defaults_and_takes_overrides(templa
     assert 0 < ADAPTIVE_SAMPLING < 1 and LR_WARMUP_MAX == 500
     cfg = register(V, F, steps=12, w_def=0.0, adaptive_sampling=0.0, lr_warmup=0, **kw).embedding.info["config"]
     assert (cfg["w_def"], cfg["adaptive_sampling"], cfg["lr_warmup"]) == (0.0, 0.0, 0)
+    # the ICP's lips-landmark term is on by default, recorded, and off at weight 0
+    from sphear_core.registration.pipeline import REFINE_LANDMARK_WEIGHT
+
+    kw.update(refine_iterations=1)
+    rec = register(V, F, steps=12, **kw).metrics["refine_landmarks"]
+    assert rec == {"groups": ["lips"], "weight": REFINE_LANDMARK_WEIGHT, "pairs": len(template.landmark_groups["lips"])}
+    assert register(V, F, steps=12, refine_landmark_weight=0, **kw).metrics["refine_landmarks"] is None
 
 
 def test_register_cli_paper_mode_and_training_overrides(tmp_path, template):

@@ -27,10 +27,19 @@ PRIORS = ("laplacian", "deformation")
 IDENTITY_WEIGHT = 0.03
 
 
+def check_weight(w, name: str) -> None:
+    """Refuse, by ``name``, a weight that is not a finite number >= 0 (a bool or a string is not one)."""
+    number = not isinstance(w, bool) and isinstance(w, (int, float, np.integer, np.floating))
+    if not (number and np.isfinite(w) and w >= 0):
+        raise InputError(f"{name} must be a number >= 0, got {w!r}")
+
+
 def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: int = 12,
                  stiffness=(30.0, 1.0), exclude_faces: np.ndarray | None = None,
                  cover: tuple[np.ndarray, np.ndarray] | None = None, point_weight: float | None = None,
-                 prior: str = "laplacian", identity_weight: float = IDENTITY_WEIGHT) -> np.ndarray:
+                 prior: str = "laplacian", identity_weight: float = IDENTITY_WEIGHT,
+                 landmarks: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                 landmark_weight: float = 1.0) -> np.ndarray:
     """Non-rigid ICP of the template skin ``x`` (Vs, 3) onto a surface (``proj``: a surface
     projector, in the template frame), its vertices ``ids`` pulled to their closest points.
 
@@ -50,9 +59,14 @@ def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: 
     similarity of the template costs it nothing but that pull, where the Laplacian prior charges
     each vertex its turned and scaled Laplacian coordinate; so, free to slide along the scan, the
     skin drifts less from where a correspondence that changes the head's shape smoothly puts it.
+    ``landmarks`` ``(vertex_ids (K, 3), bary (K, 3), points (K, 3))``: points on the template skin
+    (barycentric in the skin triangles ``vertex_ids``) each pulled to its point (same frame as
+    ``x``) every round, ``landmark_weight * |sum_i bary_i x_i - point|^2`` (a vertex's own
+    point-to-point pull is 1), where the closest points cannot say where on the scan a part goes (an
+    open mouth's lips, :func:`sphear_core.registration.pipeline.refine_nricp`).
     Returns the deformed skin.
     """
-    from scipy.sparse import csr_matrix, diags, hstack
+    from scipy.sparse import csr_matrix, diags, hstack, vstack
     from scipy.sparse.linalg import factorized
 
     from sphear_core.geometry.data import skin_adjacency
@@ -62,9 +76,8 @@ def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: 
     faces = template.faces[template.skin_faces]
     n = template.n_skin_vertices
     x0 = template.vertices[:n].astype(np.float64)
-    good = not isinstance(identity_weight, bool) and isinstance(identity_weight, (int, float))
-    if prior == "deformation" and not (good and np.isfinite(identity_weight) and identity_weight >= 0):
-        raise InputError(f"identity_weight must be a number >= 0, got {identity_weight!r}")
+    if prior == "deformation":
+        check_weight(identity_weight, "identity_weight")
     if prior == "laplacian":
         A = skin_adjacency(faces, n)
         L = (diags(np.asarray(A.sum(1)).ravel()) - A).tocsr()
@@ -94,6 +107,7 @@ def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: 
         inside[ids] = True
         outer_F = faces[inside[faces].all(1)]
         interior = ~_border_faces(outer_F, n)  # outer-skin faces off its border (neck, openings)
+    marks = _landmark_rows(landmarks, landmark_weight, n)
     reuse: dict = {}  # the point-to-plane rounds' preconditioner
     for it in range(iterations):
         lam = stiffness[0] * (stiffness[1] / stiffness[0]) ** (it / max(iterations - 1, 1))
@@ -104,6 +118,8 @@ def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: 
         if exclude_faces is not None:
             gate &= ~exclude_faces[f]
         C, points = _coverage_rows(x, outer_F, interior, *cover) if cover is not None else (None, None)
+        if marks is not None:
+            C, points = marks if C is None else (vstack([C, marks[0]]).tocsr(), np.concatenate([points, marks[1]]))
         if C is not None and N > n:
             C = hstack([C, csr_matrix((C.shape[0], N - n))]).tocsr()
         if point_weight is None:
@@ -122,6 +138,30 @@ def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: 
             z = _plane_step(z, z0, Q, lam, ids[gate], cp[gate], surface_normals[f[gate]], point_weight, C, points,
                             reuse=reuse)
     return z[:n]
+
+
+def _landmark_rows(landmarks, weight, n: int):
+    """(rows (K, n) sparse, targets (K, 3)) of :func:`nricp_deform`'s landmark term, each scaled by
+    the root of ``weight`` (so that the normal equations carry ``weight``); None without landmarks."""
+    from scipy.sparse import csr_matrix
+
+    if landmarks is None:
+        return None
+    check_weight(weight, "landmark_weight")
+    if len(landmarks) != 3:
+        raise InputError("landmarks must be (vertex_ids (K, 3), bary (K, 3), points (K, 3))")
+    vid, bary, pts = (np.asarray(a) for a in landmarks)
+    k = len(pts)
+    if vid.shape != (k, 3) or bary.shape != (k, 3) or pts.shape != (k, 3):
+        raise InputError(f"landmarks: vertex_ids, bary and points must all be (K, 3), got {vid.shape}, {bary.shape}, "
+                         f"{pts.shape}")
+    if not (np.issubdtype(vid.dtype, np.integer) and (k == 0 or (vid.min() >= 0 and vid.max() < n))):
+        raise InputError(f"landmarks: vertex_ids must be integer indices of the {n} skin vertices")
+    if not (np.isfinite(bary).all() and np.isfinite(pts).all()):
+        raise InputError("landmarks: bary and points must be finite (leave missing landmarks out)")
+    w = np.sqrt(float(weight))
+    rows = csr_matrix(((w * bary).ravel(), (np.repeat(np.arange(k), 3), vid.ravel())), shape=(k, n))
+    return rows, w * pts.astype(np.float64)
 
 
 def _fourth_vertices(x: np.ndarray, faces: np.ndarray) -> np.ndarray:

@@ -52,6 +52,15 @@ REFINE_POINT_WEIGHT = 0.1
 # which a similarity leaves alike: 1.32 mm from the ground truth there (identity weight 0.01). On the 10 clean ICT
 # benchmark targets, not tuned on: 1.75 / 2.04 -> 1.34 / 1.90 mm, neutral / expressions (docs/registration.md).
 REFINE_PRIOR = "deformation"
+# The ICP's landmark term (refine_nricp's landmarks; since stop 25): the scan's automatic landmarks of these
+# FaceMesh groups pull the template's points of the same index (paired as register's L_lmks pairs them), each
+# with this weight (a skin vertex's pull to the scan is 1). Where the mouth is open, pursed or pushed aside the
+# closest points cannot say where on the scan the lips go, and the prior puts them where it is least. Chosen on
+# six ICT heads that are no benchmark target (neutral 100, 101; expressions 100, 101, 126 (jawOpen), 139
+# (mouthPucker)), from their saved SR results: face correspondence, neutral / expressions, weight 0 / 3 / 10:
+# 1.542 / 1.807, 1.510 / 1.710, 1.506 / 1.677 mm (docs/registration.md, item 8, *Its landmarks*).
+REFINE_LANDMARK_GROUPS = ("lips",)
+REFINE_LANDMARK_WEIGHT = 10.0
 COVER_POINTS = 65536  # scan points at most that the ICP's coverage term looks at (refine_nricp)
 TEXTURE_MAX_SIDE = 2048  # larger scan textures are box-filtered down for the landmark renders (512 px views)
 MAX_TRAIN_FACES = 2_000_000  # larger scans are subsampled to a point set for training
@@ -619,6 +628,7 @@ def project_registration(template, vertices, scan_V, scan_F, **options):
 def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10000, seed: int = 0,
              device="cpu", refine_landmarks="snap", template_landmarks="auto", prior="default",
              project="scan", refine_iterations: int = REFINE_ITERATIONS, refine_prior: str = REFINE_PRIOR,
+             refine_landmark_weight: float = REFINE_LANDMARK_WEIGHT,
              progress_callback=None, name: str = "scan",
              colors: ScanColors | None = None, stage_callback=None, orientation: str = "auto",
              units: str = "auto", landmark_correction: bool = True, **train_options) -> Registration:
@@ -653,10 +663,12 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
     non-rigid ICP (:func:`refine_nricp`, point-to-plane) run from the registration before the
     projection: the embedding gives the global correspondence, the ICP takes out its local folds
     and blur. On the benchmark's clean ICT targets this lowers the face correspondence error from
-    ~2.5 / 2.9 to ~1.3 / 1.9 mm (neutral / expressions) and scan-to-template from ~0.4 to ~0.1
+    ~2.5 / 2.9 to ~1.3 / 1.7 mm (neutral / expressions) and scan-to-template from ~0.4 to ~0.1
     mm. ``refine_iterations=0, project="none"`` gives the paper's ``R = g(f(V_t, c_t), c_s)``
     unchanged. ``refine_prior`` (default :data:`REFINE_PRIOR`): the ICP's smoothness prior,
-    "deformation" or "laplacian" (:func:`.nricp.nricp_deform`).
+    "deformation" or "laplacian" (:func:`.nricp.nricp_deform`). ``refine_landmark_weight`` (default
+    :data:`REFINE_LANDMARK_WEIGHT`; 0 leaves the term out): the ICP also pulls the template's lips
+    landmarks (:data:`REFINE_LANDMARK_GROUPS`, paired as in L_lmks) to the scan's.
     ``progress_callback(step, steps, losses)`` follows the training; ``stage_callback(text)`` is
     told each stage as it starts ("checking the scan", "landmarks: ...", "training", "non-rigid
     ICP", "projection onto the scan", "metrics"), and ``metrics["stage_seconds"]`` records them.
@@ -669,6 +681,7 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
     from dataclasses import replace
 
     from sphear_core.registration.baselines import landmark_procrustes
+    from sphear_core.registration.nricp import check_weight
     from sphear_core.registration.prior import (
         WARM_W_REG_START,
         extend_into_sockets,
@@ -688,6 +701,7 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
         raise InputError(f"orientation must be one of {ORIENTATIONS}, got {orientation!r}")
     _check_refine_iterations(refine_iterations)  # before the training, not after it
     _check_refine_prior(refine_prior)
+    check_weight(refine_landmark_weight, "refine_landmark_weight")
     stages = _Stages(stage_callback)
     stages.start("checking the scan")
     tpl = template or default_template()
@@ -701,9 +715,12 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
         template_landmarks = "facemesh" if auto else "defined"
     # the template's FaceMesh points, computed once (a template without its committed file renders them): the
     # template side of L_lmks, and what the automatic landmarks' orientation check fits
-    from sphear_core.landmarks.template_facemesh import reliable_points
+    from sphear_core.landmarks.template_facemesh import template_facemesh_landmarks
 
-    fm_points = reliable_points(tpl) if template_landmarks == "facemesh" or (auto and orientation == "auto") else None
+    fm_landmarks = fm_points = None
+    if template_landmarks == "facemesh" or (auto and orientation == "auto"):
+        fm_landmarks = template_facemesh_landmarks(tpl).reliable(tpl)  # as reliable_points() gives them
+        fm_points = fm_landmarks.points(tpl.vertices, tpl.faces)
     if auto:
         stages.start("landmarks: 16 views, FaceMesh, triangulation")
         correction = None
@@ -774,10 +791,14 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
         # the embedding's own surface fit, then the refinement's / projection's
         fit["embedding_template_to_scan_mm"] = _mm(_surface_distance(V, F, R_outer))
         fit["embedding_scan_to_template_mm"] = _mm(_surface_distance(R_outer, outer_F, s2t_points))
+    marks = None
     if refine_iterations:
         stages.start("non-rigid ICP")
+        if refine_landmark_weight > 0:  # the template side as L_lmks has it
+            marks = refine_landmark_pairs(tpl, P, fm_landmarks if template_landmarks == "facemesh" else None)
         R_outer = refine_nricp(tpl, outer_ids, extend_into_sockets(tpl, outer_ids, R_outer), V, F, sim,
-                               iterations=refine_iterations, prior=refine_prior)[outer_ids]
+                               iterations=refine_iterations, prior=refine_prior, landmarks=marks,
+                               landmark_weight=refine_landmark_weight)[outer_ids]
     if project == "scan":
         stages.start("projection onto the scan")
         R_outer, proj_report = project_onto_scan(R_outer, outer_F, V, F)
@@ -797,6 +818,8 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
         "refine_iterations": int(refine_iterations),
         "refine_stiffness": list(REFINE_STIFFNESS), "refine_point_weight": REFINE_POINT_WEIGHT,
         "refine_prior": refine_prior,
+        "refine_landmarks": None if marks is None else {"groups": list(REFINE_LANDMARK_GROUPS),
+                                                        "weight": float(refine_landmark_weight), "pairs": len(marks[0])},
         "scan_report": {k: v for k, v in rep.__dict__.items()},
         "template_hash": tpl.hash,
     }
@@ -828,6 +851,26 @@ def _check_refine_iterations(n) -> None:
         raise InputError(f"refine_iterations must be an integer >= 0, got {n!r}")
 
 
+def refine_landmark_pairs(template, P: np.ndarray, surface_landmarks=None, groups=REFINE_LANDMARK_GROUPS):
+    """``(face, bary, points)`` for :func:`refine_nricp`'s landmark term: the template's points of
+    the FaceMesh landmark ``groups`` and the scan's landmarks ``P`` (478, 3) of the same index.
+    ``surface_landmarks`` (a :class:`~sphear_core.landmarks.template_facemesh.SurfaceLandmarks`, as
+    register's L_lmks uses them with ``template_landmarks="facemesh"``: where FaceMesh finds them on
+    the template, its reliable ones) are the template's points; None: its defined ones. Pairs
+    missing on either side are left out."""
+    P = np.asarray(P, np.float64)
+    check_shape(P, "landmarks", (478, 3))
+    if surface_landmarks is None:
+        face, bary = template.landmarks478
+        valid = np.ones(len(face), bool)
+    else:
+        face, bary, valid = surface_landmarks.face, surface_landmarks.bary, surface_landmarks.valid
+    keep = np.zeros(len(face), bool)
+    keep[sorted({i for g in groups for i in template.landmark_groups[g]})] = True
+    keep &= valid & np.isfinite(P).all(1)
+    return np.asarray(face)[keep], np.asarray(bary)[keep], P[keep]
+
+
 def _check_refine_prior(prior) -> None:
     from sphear_core.registration.nricp import PRIORS
 
@@ -837,7 +880,9 @@ def _check_refine_prior(prior) -> None:
 
 def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int = REFINE_ITERATIONS,
                  stiffness=REFINE_STIFFNESS, cover: bool = True, cover_points: int | None = None,
-                 point_weight: float | None = REFINE_POINT_WEIGHT, prior: str = REFINE_PRIOR) -> np.ndarray:
+                 point_weight: float | None = REFINE_POINT_WEIGHT, prior: str = REFINE_PRIOR,
+                 landmarks: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                 landmark_weight: float = REFINE_LANDMARK_WEIGHT) -> np.ndarray:
     """Non-rigid ICP of a registration ``R`` (template vertices in scan coordinates) onto the scan.
 
     In the template frame (``sim``: scan -> template), the outer skin ``outer_ids`` is pulled to
@@ -851,6 +896,10 @@ def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int
     slide along them (:func:`~sphear_core.registration.nricp.nricp_deform`); None pulls it to the
     closest points themselves. ``prior`` (default :data:`REFINE_PRIOR`): the smoothness prior,
     "deformation" (deformation gradients) or "laplacian" (the template's Laplacian coordinates).
+    ``landmarks`` ``(face (K,), bary (K, 3), points (K, 3))``: template surface points (faces of
+    ``template.faces`` on the skin, barycentric) and the scan landmarks they belong at (scan
+    coordinates; rows with a NaN point are left out), each pulled there with ``landmark_weight``
+    (default :data:`REFINE_LANDMARK_WEIGHT`; a skin vertex's own pull to the scan is 1).
     Returns the refined skin vertices in scan coordinates.
     """
     from sphear_core.ops.proximity import ExactSurfaceProjector
@@ -881,9 +930,21 @@ def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int
         if len(pick) > n_cover:
             pick = np.sort(np.random.default_rng(0).choice(pick, n_cover, replace=False))
         pts = (V[pick], vertex_normals(V, scan_F)[pick])
+    marks = None
+    if landmarks is not None:
+        if len(landmarks) != 3:
+            raise InputError("landmarks must be (face (K,), bary (K, 3), points (K, 3))")
+        face, bary, P = (np.asarray(a) for a in landmarks)
+        if face.ndim != 1 or not np.issubdtype(face.dtype, np.integer) or (
+                len(face) and (face.min() < 0 or face.max() >= len(template.faces))):
+            raise InputError(f"landmarks: face must be (K,) indices of the template's {len(template.faces)} faces")
+        check_shape(bary, "landmark bary", (len(face), 3))
+        check_shape(P, "landmark points", (len(face), 3))
+        keep = np.isfinite(P.astype(np.float64)).all(1)
+        marks = (template.faces[face[keep]], bary[keep], sim.apply(P[keep].astype(np.float64)))
     x = nricp_deform(template, proj, sim.apply(np.asarray(R, np.float64)[:ns]), np.asarray(outer_ids),
                      iterations=iterations, stiffness=tuple(stiff), exclude_faces=border, cover=pts,
-                     point_weight=point_weight, prior=prior)
+                     point_weight=point_weight, prior=prior, landmarks=marks, landmark_weight=landmark_weight)
     return sim.invert(x)
 
 
