@@ -671,13 +671,13 @@ def test_register_trains_with_its_documented_defaults_and_takes_overrides(templa
     assert 0 < ADAPTIVE_SAMPLING < 1 and LR_WARMUP_MAX == 500
     cfg = register(V, F, steps=12, w_def=0.0, adaptive_sampling=0.0, lr_warmup=0, **kw).embedding.info["config"]
     assert (cfg["w_def"], cfg["adaptive_sampling"], cfg["lr_warmup"]) == (0.0, 0.0, 0)
-    # the ICP's lips-landmark term is on by default, recorded, and off at weight 0
+    # the ICP's lips-landmark term: none without the ICP (above), on by default with it, and recorded
     from sphear_core.registration.pipeline import REFINE_LANDMARK_WEIGHT
 
+    assert reg.metrics["refine_landmarks"] is None
     kw.update(refine_iterations=1)
     rec = register(V, F, steps=12, **kw).metrics["refine_landmarks"]
     assert rec == {"groups": ["lips"], "weight": REFINE_LANDMARK_WEIGHT, "pairs": len(template.landmark_groups["lips"])}
-    assert register(V, F, steps=12, refine_landmark_weight=0, **kw).metrics["refine_landmarks"] is None
 
 
 def test_register_cli_paper_mode_and_training_overrides(tmp_path, template):
