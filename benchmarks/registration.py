@@ -267,8 +267,9 @@ def _derived(method: str, template, R_sr, tgt, sr_metrics: dict, landmarks=None,
 
     t0 = time.time()
     R_sr = np.asarray(R_sr, np.float64)
+    weight = REFINE_LANDMARK_WEIGHT if landmark_weight is None else landmark_weight
     if method == "sr_refine":
-        R_sr = refine_sr(template, R_sr, tgt, landmarks=landmarks, landmark_weight=landmark_weight)
+        R_sr = refine_sr(template, R_sr, tgt, landmarks=landmarks, landmark_weight=weight)
     R, rep = project_registration(template, R_sr, tgt.vertices, tgt.faces)
     m = evaluate(template, R, tgt, None, None)
     for k in ("landmark_mean", "landmark_median", "landmark_per_point_mm"):
@@ -276,8 +277,7 @@ def _derived(method: str, template, R_sr, tgt, sr_metrics: dict, landmarks=None,
     m["seconds"] = sr_metrics["seconds"] + time.time() - t0
     m["projection"] = rep.to_dict()
     if method == "sr_refine":  # what its ICP's landmark term was (a cached result keeps the one it was made with)
-        m["refine_landmarks"] = None if landmarks is None else {
-            "pairs": len(landmarks[0]), "weight": REFINE_LANDMARK_WEIGHT if landmark_weight is None else landmark_weight}
+        m["refine_landmarks"] = None if landmarks is None else {"pairs": len(landmarks[0]), "weight": weight}
     return m
 
 
@@ -298,25 +298,31 @@ def _template_side(args) -> str:
     return "facemesh" if args.landmarks == "auto" and args.template_landmarks == "facemesh" else "defined"
 
 
+def _template_landmarks(template, args):
+    """The template side's landmarks when it is FaceMesh's view of the template (its reliable points,
+    as register() uses them, unless ``--all-template-landmarks``); None when it is the defined points."""
+    if _template_side(args) == "defined":
+        return None
+    from sphear_core.landmarks.template_facemesh import template_facemesh_landmarks
+
+    lm = template_facemesh_landmarks(template)
+    return lm if args.all_template_landmarks else lm.reliable(template)
+
+
 def _scan_landmarks(template, tgt, args, seed: int):
     """(P (478, 3), info, face, bary): the scan landmarks every method gets (NaN where not used) and
     the template points (faces, barycentric) they pair with."""
     from sphear_core.registration.pipeline import scan_landmarks_auto
 
+    face, bary = template.landmarks478
     if args.landmarks == "gt":
         # oracle: the template's defined landmarks through the ground-truth correspondence
-        face, bary = template.landmarks478
         return gt_landmarks(template, tgt, face, bary), {"source": "ground truth"}, face, bary
     P, lm_info = scan_landmarks_auto(tgt.vertices, tgt.faces, refine=args.refine, refine_steps=args.refine_steps,
                                      seed=seed, correction=None if args.no_landmark_correction else "default")
-    if args.template_landmarks != "facemesh":
-        face, bary = template.landmarks478
+    lm = _template_landmarks(template, args)
+    if lm is None:
         return P, lm_info, face, bary
-    from sphear_core.landmarks.template_facemesh import template_facemesh_landmarks
-
-    lm = template_facemesh_landmarks(template)
-    if not args.all_template_landmarks:
-        lm = lm.reliable(template)  # as register() does
     return np.where(lm.valid[:, None], P, np.nan), lm_info, lm.face, lm.bary  # the same landmarks for every method
 
 
@@ -327,12 +333,7 @@ def _icp_landmarks(template, args, P):
 
     if args.refine_landmark_weight <= 0:
         return None
-    if _template_side(args) == "defined":
-        return refine_landmark_pairs(template, P)
-    from sphear_core.landmarks.template_facemesh import template_facemesh_landmarks
-
-    lm = template_facemesh_landmarks(template)
-    return refine_landmark_pairs(template, P, lm if args.all_template_landmarks else lm.reliable(template))
+    return refine_landmark_pairs(template, P, _template_landmarks(template, args))
 
 
 def _run_target(template, ict, idx, variant, expression, args, name: str, out: Path, done: dict | None = None) -> dict:
