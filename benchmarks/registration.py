@@ -611,7 +611,7 @@ def main(argv=None) -> int:
             ", ".join(f"{k} {v:.2f}" for k, v in groups.items())))
     meta = {"steps": args.steps, "refine": args.refine, "landmarks": args.landmarks,
             "template_landmarks": args.template_landmarks, "w_def": args.w_def,
-            "refine_landmarks": {"groups": list(REFINE_LANDMARK_GROUPS), "weight": args.refine_landmark_weight},
+            "refine_landmarks": {"groups": dict(REFINE_LANDMARK_GROUPS), "weight": args.refine_landmark_weight},
             "template_landmark_max_offset_mm": None if args.all_template_landmarks else 10.0,
             "refine_steps": args.refine_steps, "prior": not args.no_prior,
             "dropped_landmark_groups": args.drop_landmarks, "first_target": args.start,

@@ -198,6 +198,7 @@ def build_parser() -> argparse.ArgumentParser:
         ADAPTIVE_SAMPLING,
         LR_WARMUP_MAX,
         REFINE_ITERATIONS,
+        REFINE_LANDMARK_GROUPS,
         REFINE_LANDMARK_WEIGHT,
         REFINE_PRIOR,
     )
@@ -272,8 +273,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"the non-rigid ICP's smoothness prior (default {REFINE_PRIOR}): alike deformation gradients "
                         "of neighbouring triangles, or the template's uniform-Laplacian coordinates (the older default)")
     p.add_argument("--refine-landmark-weight", type=float, default=REFINE_LANDMARK_WEIGHT,
-                   help=f"weight of the non-rigid ICP's pull of the template's lips landmarks to the scan's (default "
-                        f"{REFINE_LANDMARK_WEIGHT}; a skin vertex's pull to the scan is 1; 0 leaves it out)")
+                   help=f"weight of the non-rigid ICP's pull of the template's landmarks to the scan's (default "
+                        f"{REFINE_LANDMARK_WEIGHT}, times each group's: "
+                        + ", ".join(f"{g} {w:g}" for g, w in REFINE_LANDMARK_GROUPS.items())
+                        + "; a skin vertex's pull to the scan is 1; 0 leaves the term out)")
     p.add_argument("--adaptive", type=float, default=None,
                    help=f"fraction of each step's surface samples drawn where the error is (default "
                         f"{ADAPTIVE_SAMPLING}; not in the paper, 0 = its plain area-uniform sampling)")

@@ -539,7 +539,7 @@ def test_nricp_landmark_term_places_the_lips_where_the_closest_points_cannot(tem
 
     from sphear_core.ops.proximity import ExactSurfaceProjector
     from sphear_core.registration.baselines import Similarity
-    from sphear_core.registration.pipeline import refine_landmark_pairs, refine_nricp
+    from sphear_core.registration.pipeline import REFINE_LANDMARK_GROUPS, refine_landmark_pairs, refine_nricp
     from sphear_core.registration.prior import outer_skin
 
     ns = template.n_skin_vertices
@@ -553,7 +553,10 @@ def test_nricp_landmark_term_places_the_lips_where_the_closest_points_cannot(tem
     full = template.vertices.astype(np.float64).copy()
     full[:ns] = moved
     marks = refine_landmark_pairs(template, template.landmark_points(full, "478"))
-    assert len(marks[0]) == len(template.landmark_groups["lips"])
+    groups = template.landmark_groups
+    assert len(marks[0]) == len({*groups["lips"], *groups["face_oval"]})  # register()'s groups, each its weight
+    assert (marks[3] == 1.0).sum() == len(groups["lips"])
+    assert (marks[3] == REFINE_LANDMARK_GROUPS["face_oval"]).sum() == len(groups["face_oval"])
     sim = Similarity(1.0, np.eye(3), np.zeros(3))
     start = np.linalg.norm(rest - moved, axis=1)[lips].mean()
     err = {}
@@ -566,7 +569,8 @@ def test_nricp_landmark_term_places_the_lips_where_the_closest_points_cannot(tem
     far = near < 1e-3
     assert err[30.0][far].mean() < 2e-4  # the rest of the head is not dragged along
     for bad, what in (((marks[0], marks[1]), "landmarks must be"), ((marks[0] + 10**7, *marks[1:]), "face must be"),
-                      ((marks[0], marks[1][:3], marks[2]), "landmark bary")):
+                      ((marks[0], marks[1][:3], marks[2]), "landmark bary"),
+                      ((*marks[:3], marks[3][:2]), "weights must be"), ((*marks[:3], -marks[3]), "weights must be")):
         with pytest.raises(InputError, match=what):
             refine_nricp(template, ids, rest, S, G, sim, iterations=1, landmarks=bad)
     for w in (-1.0, np.nan, "3", True):
@@ -574,6 +578,18 @@ def test_nricp_landmark_term_places_the_lips_where_the_closest_points_cannot(tem
             refine_nricp(template, ids, rest, S, G, sim, iterations=1, landmarks=marks, landmark_weight=w)
     with pytest.raises(InputError, match="landmarks"):
         refine_landmark_pairs(template, np.zeros((468, 3)))
+    with pytest.raises(InputError, match="landmark group 'lips'"):
+        refine_landmark_pairs(template, template.landmark_points(full, "478"), groups={"lips": -1.0})
+    # each pair's own weight scales its rows as the term's weight does
+    from sphear_core.registration.nricp import _landmark_rows
+
+    vid, bary, pts = template.faces[marks[0]], marks[1], marks[2]
+    one, own = _landmark_rows((vid, bary, pts), 10.0, ns), _landmark_rows((vid, bary, pts), 10.0 * marks[3], ns)
+    oval = marks[3] < 1.0
+    assert np.allclose(own[0][~oval].toarray(), one[0][~oval].toarray()) and np.allclose(own[1][~oval], one[1][~oval])
+    assert np.allclose(own[0][oval].toarray(), np.sqrt(marks[3][oval])[:, None] * one[0][oval].toarray())
+    with pytest.raises(InputError, match="one per landmark"):
+        _landmark_rows((vid, bary, pts), np.ones(3), ns)
     # a landmark the scan lacks (NaN) is left out, not pulled anywhere
     P = template.landmark_points(full, "478")
     P[template.landmark_groups["lips"][:5]] = np.nan
@@ -671,13 +687,15 @@ def test_register_trains_with_its_documented_defaults_and_takes_overrides(templa
     assert 0 < ADAPTIVE_SAMPLING < 1 and LR_WARMUP_MAX == 500
     cfg = register(V, F, steps=12, w_def=0.0, adaptive_sampling=0.0, lr_warmup=0, **kw).embedding.info["config"]
     assert (cfg["w_def"], cfg["adaptive_sampling"], cfg["lr_warmup"]) == (0.0, 0.0, 0)
-    # the ICP's lips-landmark term: none without the ICP (above), on by default with it, and recorded
-    from sphear_core.registration.pipeline import REFINE_LANDMARK_WEIGHT
+    # the ICP's landmark term: none without the ICP (above), on by default with it, and recorded
+    from sphear_core.registration.pipeline import REFINE_LANDMARK_GROUPS, REFINE_LANDMARK_WEIGHT
 
     assert reg.metrics["refine_landmarks"] is None
     kw.update(refine_iterations=1)
     rec = register(V, F, steps=12, **kw).metrics["refine_landmarks"]
-    assert rec == {"groups": ["lips"], "weight": REFINE_LANDMARK_WEIGHT, "pairs": len(template.landmark_groups["lips"])}
+    groups = template.landmark_groups
+    assert rec == {"groups": {"lips": 1.0, "face_oval": REFINE_LANDMARK_GROUPS["face_oval"]},
+                   "weight": REFINE_LANDMARK_WEIGHT, "pairs": len({*groups["lips"], *groups["face_oval"]})}
 
 
 def test_register_cli_paper_mode_and_training_overrides(tmp_path, template):

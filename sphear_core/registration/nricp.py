@@ -34,6 +34,15 @@ def check_weight(w, name: str) -> None:
         raise InputError(f"{name} must be a number >= 0, got {w!r}")
 
 
+def check_weights(w, k: int, name: str) -> np.ndarray:
+    """``w`` as k float weights, one per item; refused, by ``name``, unless it is k finite numbers >= 0."""
+    w = np.asarray(w)
+    if (w.shape != (k,) or not np.issubdtype(w.dtype, np.number) or w.dtype == bool
+            or not np.all(np.isfinite(w) & (w >= 0))):
+        raise InputError(f"{name} must be {k} numbers >= 0, one per landmark, got shape {w.shape} {w.dtype}")
+    return w.astype(np.float64)
+
+
 def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: int = 12,
                  stiffness=(30.0, 1.0), exclude_faces: np.ndarray | None = None,
                  cover: tuple[np.ndarray, np.ndarray] | None = None, point_weight: float | None = None,
@@ -62,8 +71,9 @@ def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: 
     ``landmarks`` ``(vertex_ids (K, 3), bary (K, 3), points (K, 3))``: points on the template skin
     (barycentric in the skin triangles ``vertex_ids``) each pulled to its point (same frame as
     ``x``) every round, ``landmark_weight * |sum_i bary_i x_i - point|^2`` (a vertex's own
-    point-to-point pull is 1), where the closest points cannot say where on the scan a part goes (an
-    open mouth's lips, :func:`sphear_core.registration.pipeline.refine_nricp`).
+    point-to-point pull is 1; ``landmark_weight`` one number, or one per landmark (K,)), where the
+    closest points cannot say where on the scan a part goes (an open mouth's lips,
+    :func:`sphear_core.registration.pipeline.refine_nricp`).
     Returns the deformed skin.
     """
     from scipy.sparse import csr_matrix, diags, hstack, vstack
@@ -142,12 +152,14 @@ def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: 
 
 def _landmark_rows(landmarks, weight, n: int):
     """(rows (K, n) sparse, targets (K, 3)) of :func:`nricp_deform`'s landmark term, each scaled by
-    the root of ``weight`` (so that the normal equations carry ``weight``); None without landmarks."""
+    the root of its ``weight`` (one number, or one per landmark (K,); so that the normal equations
+    carry ``weight``); None without landmarks."""
     from scipy.sparse import csr_matrix
 
     if landmarks is None:
         return None
-    check_weight(weight, "landmark_weight")
+    if np.ndim(weight) == 0:
+        check_weight(weight, "landmark_weight")
     if len(landmarks) != 3:
         raise InputError("landmarks must be (vertex_ids (K, 3), bary (K, 3), points (K, 3))")
     vid, bary, pts = (np.asarray(a) for a in landmarks)
@@ -159,7 +171,9 @@ def _landmark_rows(landmarks, weight, n: int):
         raise InputError(f"landmarks: vertex_ids must be integer indices of the {n} skin vertices")
     if not (np.isfinite(bary).all() and np.isfinite(pts).all()):
         raise InputError("landmarks: bary and points must be finite (leave missing landmarks out)")
-    w = np.sqrt(float(weight))
+    if np.ndim(weight) != 0:
+        weight = check_weights(weight, k, "landmark_weight")
+    w = np.broadcast_to(np.sqrt(np.asarray(weight, np.float64)), (k,))[:, None]
     rows = csr_matrix(((w * bary).ravel(), (np.repeat(np.arange(k), 3), vid.ravel())), shape=(k, n))
     return rows, w * pts.astype(np.float64)
 

@@ -54,12 +54,15 @@ REFINE_POINT_WEIGHT = 0.1
 REFINE_PRIOR = "deformation"
 # The ICP's landmark term (refine_nricp's landmarks; since stop 25): the scan's automatic landmarks of these
 # FaceMesh groups pull the template's points of the same index (paired as register's L_lmks pairs them), each
-# with this weight (a skin vertex's pull to the scan is 1). Where the mouth is open, pursed or pushed aside the
-# closest points cannot say where on the scan the lips go, and the prior puts them where it is least. Chosen on
-# six ICT heads that are no benchmark target (neutral 100, 101; expressions 100, 101, 126 (jawOpen), 139
-# (mouthPucker)), from their saved SR results: face correspondence, neutral / expressions, weight 0 / 3 / 10:
-# 1.542 / 1.807, 1.510 / 1.710, 1.506 / 1.677 mm (docs/registration.md, item 8, *Its landmarks*).
-REFINE_LANDMARK_GROUPS = ("lips",)
+# with REFINE_LANDMARK_WEIGHT times its group's weight here (a skin vertex's pull to the scan is 1). Where the
+# mouth is open, pursed or pushed aside the closest points cannot say where on the scan the lips go, and the prior
+# puts them where it is least; the face oval, weakly (stop 26), holds the face's extent, which the closest points
+# leave free to slide along the scan. Chosen on six ICT heads that are no benchmark target (neutral 100, 101;
+# expressions 100, 101, 126 (jawOpen), 139 (mouthPucker)), from their saved SR results: face correspondence,
+# neutral / expressions, lips at 0 / 3 / 10: 1.542 / 1.807, 1.510 / 1.710, 1.506 / 1.677 mm; with the face oval
+# at 0.5 / 1 / 3 (relative 0.05 / 0.1 / 0.3): 1.416 / 1.644, 1.471 / 1.655, 1.650 / 1.776 mm
+# (docs/registration.md, item 8, *Its landmarks*).
+REFINE_LANDMARK_GROUPS = {"lips": 1.0, "face_oval": 0.05}
 REFINE_LANDMARK_WEIGHT = 10.0
 COVER_POINTS = 65536  # scan points at most that the ICP's coverage term looks at (refine_nricp)
 TEXTURE_MAX_SIDE = 2048  # larger scan textures are box-filtered down for the landmark renders (512 px views)
@@ -663,12 +666,13 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
     non-rigid ICP (:func:`refine_nricp`, point-to-plane) run from the registration before the
     projection: the embedding gives the global correspondence, the ICP takes out its local folds
     and blur. On the benchmark's clean ICT targets this lowers the face correspondence error from
-    ~2.5 / 2.9 to ~1.3 / 1.7 mm (neutral / expressions) and scan-to-template from ~0.4 to ~0.1
+    ~2.5 / 2.9 to ~1.4 / 1.7 mm (neutral / expressions) and scan-to-template from ~0.4 to ~0.1
     mm. ``refine_iterations=0, project="none"`` gives the paper's ``R = g(f(V_t, c_t), c_s)``
     unchanged. ``refine_prior`` (default :data:`REFINE_PRIOR`): the ICP's smoothness prior,
     "deformation" or "laplacian" (:func:`.nricp.nricp_deform`). ``refine_landmark_weight`` (default
     :data:`REFINE_LANDMARK_WEIGHT`; 0 leaves the term out): the ICP also pulls the template's lips
-    landmarks (:data:`REFINE_LANDMARK_GROUPS`, paired as in L_lmks) to the scan's.
+    landmarks and, a twentieth as hard, its face oval's (:data:`REFINE_LANDMARK_GROUPS`, paired as in
+    L_lmks) to the scan's.
     ``progress_callback(step, steps, losses)`` follows the training; ``stage_callback(text)`` is
     told each stage as it starts ("checking the scan", "landmarks: ...", "training", "non-rigid
     ICP", "projection onto the scan", "metrics"), and ``metrics["stage_seconds"]`` records them.
@@ -818,7 +822,7 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
         "refine_iterations": int(refine_iterations),
         "refine_stiffness": list(REFINE_STIFFNESS), "refine_point_weight": REFINE_POINT_WEIGHT,
         "refine_prior": refine_prior,
-        "refine_landmarks": None if marks is None else {"groups": list(REFINE_LANDMARK_GROUPS),
+        "refine_landmarks": None if marks is None else {"groups": dict(REFINE_LANDMARK_GROUPS),
                                                         "weight": float(refine_landmark_weight), "pairs": len(marks[0])},
         "scan_report": {k: v for k, v in rep.__dict__.items()},
         "template_hash": tpl.hash,
@@ -852,12 +856,16 @@ def _check_refine_iterations(n) -> None:
 
 
 def refine_landmark_pairs(template, P: np.ndarray, surface_landmarks=None, groups=REFINE_LANDMARK_GROUPS):
-    """``(face, bary, points)`` for :func:`refine_nricp`'s landmark term: the template's points of
-    the FaceMesh landmark ``groups`` and the scan's landmarks ``P`` (478, 3) of the same index.
-    ``surface_landmarks`` (a :class:`~sphear_core.landmarks.template_facemesh.SurfaceLandmarks`, as
-    register's L_lmks uses them with ``template_landmarks="facemesh"``: where FaceMesh finds them on
-    the template, its reliable ones) are the template's points; None: its defined ones. Pairs
-    missing on either side are left out."""
+    """``(face, bary, points, weights)`` for :func:`refine_nricp`'s landmark term: the template's
+    points of the FaceMesh landmark ``groups`` and the scan's landmarks ``P`` (478, 3) of the same
+    index, and each pair's weight relative to the term's (``groups`` {name: relative weight}, or
+    names, each then 1). ``surface_landmarks`` (a
+    :class:`~sphear_core.landmarks.template_facemesh.SurfaceLandmarks`, as register's L_lmks uses
+    them with ``template_landmarks="facemesh"``: where FaceMesh finds them on the template, its
+    reliable ones) are the template's points; None: its defined ones. Pairs missing on either side
+    are left out."""
+    from sphear_core.registration.nricp import check_weight
+
     P = np.asarray(P, np.float64)
     check_shape(P, "landmarks", (478, 3))
     if surface_landmarks is None:
@@ -865,10 +873,14 @@ def refine_landmark_pairs(template, P: np.ndarray, surface_landmarks=None, group
         valid = np.ones(len(face), bool)
     else:
         face, bary, valid = surface_landmarks.face, surface_landmarks.bary, surface_landmarks.valid
-    keep = np.zeros(len(face), bool)
-    keep[sorted({i for g in groups for i in template.landmark_groups[g]})] = True
-    keep &= valid & np.isfinite(P).all(1)
-    return np.asarray(face)[keep], np.asarray(bary)[keep], P[keep]
+    relative = groups if isinstance(groups, dict) else dict.fromkeys(groups, 1.0)
+    weight = np.zeros(len(face))
+    for g, w in relative.items():
+        check_weight(w, f"the weight of landmark group {g!r}")
+        ids = template.landmark_groups[g]
+        weight[ids] = np.maximum(weight[ids], w)
+    keep = (weight > 0) & valid & np.isfinite(P).all(1)
+    return np.asarray(face)[keep], np.asarray(bary)[keep], P[keep], weight[keep]
 
 
 def _check_refine_prior(prior) -> None:
@@ -896,15 +908,16 @@ def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int
     slide along them (:func:`~sphear_core.registration.nricp.nricp_deform`); None pulls it to the
     closest points themselves. ``prior`` (default :data:`REFINE_PRIOR`): the smoothness prior,
     "deformation" (deformation gradients) or "laplacian" (the template's Laplacian coordinates).
-    ``landmarks`` ``(face (K,), bary (K, 3), points (K, 3))``: template surface points (faces of
-    ``template.faces`` on the skin, barycentric) and the scan landmarks they belong at (scan
-    coordinates; rows with a NaN point are left out), each pulled there with ``landmark_weight``
-    (default :data:`REFINE_LANDMARK_WEIGHT`; a skin vertex's own pull to the scan is 1).
+    ``landmarks`` ``(face (K,), bary (K, 3), points (K, 3)[, weights (K,)])``: template surface
+    points (faces of ``template.faces`` on the skin, barycentric) and the scan landmarks they belong
+    at (scan coordinates; rows with a NaN point are left out), each pulled there with
+    ``landmark_weight`` (default :data:`REFINE_LANDMARK_WEIGHT`; a skin vertex's own pull to the scan
+    is 1) times its own weight (default 1; :func:`refine_landmark_pairs` gives them).
     Returns the refined skin vertices in scan coordinates.
     """
     from sphear_core.ops.proximity import ExactSurfaceProjector
     from sphear_core.ops.topology import vertex_normals
-    from sphear_core.registration.nricp import nricp_deform
+    from sphear_core.registration.nricp import check_weight, check_weights, nricp_deform
     from sphear_core.registration.projection import _border_faces
 
     ns = template.n_skin_vertices
@@ -932,16 +945,19 @@ def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int
         pts = (V[pick], vertex_normals(V, scan_F)[pick])
     marks = None
     if landmarks is not None:
-        if len(landmarks) != 3:
-            raise InputError("landmarks must be (face (K,), bary (K, 3), points (K, 3))")
-        face, bary, P = (np.asarray(a) for a in landmarks)
+        if len(landmarks) not in (3, 4):
+            raise InputError("landmarks must be (face (K,), bary (K, 3), points (K, 3)[, weights (K,)])")
+        face, bary, P = (np.asarray(a) for a in landmarks[:3])
         if face.ndim != 1 or not np.issubdtype(face.dtype, np.integer) or (
                 len(face) and (face.min() < 0 or face.max() >= len(template.faces))):
             raise InputError(f"landmarks: face must be (K,) indices of the template's {len(template.faces)} faces")
         check_shape(bary, "landmark bary", (len(face), 3))
         check_shape(P, "landmark points", (len(face), 3))
+        own = np.ones(len(face)) if len(landmarks) == 3 else check_weights(landmarks[3], len(face), "landmarks: weights")
+        check_weight(landmark_weight, "landmark_weight")
         keep = np.isfinite(P.astype(np.float64)).all(1)
         marks = (template.faces[face[keep]], bary[keep], sim.apply(P[keep].astype(np.float64)))
+        landmark_weight = float(landmark_weight) * own[keep].astype(np.float64)
     x = nricp_deform(template, proj, sim.apply(np.asarray(R, np.float64)[:ns]), np.asarray(outer_ids),
                      iterations=iterations, stiffness=tuple(stiff), exclude_faces=border, cover=pts,
                      point_weight=point_weight, prior=prior, landmarks=marks, landmark_weight=landmark_weight)
