@@ -48,7 +48,7 @@ def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: 
                  cover: tuple[np.ndarray, np.ndarray] | None = None, point_weight: float | None = None,
                  prior: str = "laplacian", identity_weight: float = IDENTITY_WEIGHT,
                  landmarks: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
-                 landmark_weight: float = 1.0) -> np.ndarray:
+                 landmark_weight: float | np.ndarray = 1.0) -> np.ndarray:
     """Non-rigid ICP of the template skin ``x`` (Vs, 3) onto a surface (``proj``: a surface
     projector, in the template frame), its vertices ``ids`` pulled to their closest points.
 

@@ -893,7 +893,7 @@ def _check_refine_prior(prior) -> None:
 def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int = REFINE_ITERATIONS,
                  stiffness=REFINE_STIFFNESS, cover: bool = True, cover_points: int | None = None,
                  point_weight: float | None = REFINE_POINT_WEIGHT, prior: str = REFINE_PRIOR,
-                 landmarks: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                 landmarks: tuple[np.ndarray, ...] | None = None,
                  landmark_weight: float = REFINE_LANDMARK_WEIGHT) -> np.ndarray:
     """Non-rigid ICP of a registration ``R`` (template vertices in scan coordinates) onto the scan.
 
@@ -957,7 +957,7 @@ def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int
         check_weight(landmark_weight, "landmark_weight")
         keep = np.isfinite(P.astype(np.float64)).all(1)
         marks = (template.faces[face[keep]], bary[keep], sim.apply(P[keep].astype(np.float64)))
-        landmark_weight = float(landmark_weight) * own[keep].astype(np.float64)
+        landmark_weight = float(landmark_weight) * own[keep]
     x = nricp_deform(template, proj, sim.apply(np.asarray(R, np.float64)[:ns]), np.asarray(outer_ids),
                      iterations=iterations, stiffness=tuple(stiff), exclude_faces=border, cover=pts,
                      point_weight=point_weight, prior=prior, landmarks=marks, landmark_weight=landmark_weight)
