@@ -45,6 +45,7 @@ from sphear_core.registration.pipeline import (  # noqa: E402
     ADAPTIVE_SAMPLING,
     LR_WARMUP_MAX,
     REFINE_LANDMARK_GROUPS,
+    REFINE_LANDMARK_ROBUST,
     REFINE_LANDMARK_WEIGHT,
     W_DEF,
 )
@@ -611,7 +612,8 @@ def main(argv=None) -> int:
             ", ".join(f"{k} {v:.2f}" for k, v in groups.items())))
     meta = {"steps": args.steps, "refine": args.refine, "landmarks": args.landmarks,
             "template_landmarks": args.template_landmarks, "w_def": args.w_def,
-            "refine_landmarks": {"groups": dict(REFINE_LANDMARK_GROUPS), "weight": args.refine_landmark_weight},
+            "refine_landmarks": {"groups": dict(REFINE_LANDMARK_GROUPS), "robust_m": dict(REFINE_LANDMARK_ROBUST),
+                                 "weight": args.refine_landmark_weight},
             "template_landmark_max_offset_mm": None if args.all_template_landmarks else 10.0,
             "refine_steps": args.refine_steps, "prior": not args.no_prior,
             "dropped_landmark_groups": args.drop_landmarks, "first_target": args.start,

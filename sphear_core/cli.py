@@ -144,6 +144,9 @@ def cmd_register(args) -> int:
               units=args.units,
               refine_iterations=args.refine_iterations, refine_prior=args.refine_prior,
               refine_landmark_weight=args.refine_landmark_weight, use_colors=args.colors,
+              refine_landmark_groups=None if args.refine_landmark_groups is None else dict(args.refine_landmark_groups),
+              refine_landmark_robust=None if args.refine_landmark_robust is None
+              else {g: mm * 1e-3 for g, mm in args.refine_landmark_robust},
               landmark_correction=not args.no_landmark_correction)
     if args.adaptive is not None:
         kw["adaptive_sampling"] = args.adaptive
@@ -179,6 +182,18 @@ def cmd_register(args) -> int:
     return 0
 
 
+def _group_weight(text: str) -> tuple[str, float]:
+    """``GROUP:NUMBER`` from the command line, as (group, number)."""
+    name, sep, value = text.partition(":")
+    try:
+        number = float(value)
+    except ValueError:
+        number = None
+    if not sep or not name or number is None:
+        raise argparse.ArgumentTypeError(f"expected GROUP:NUMBER (e.g. lips:1), got {text!r}")
+    return name, number
+
+
 def _forward(fn_name: str):
     """A sub-command whose options live in :mod:`sphear_core.geometry.cli` (it parses the rest of the line)."""
 
@@ -199,6 +214,7 @@ def build_parser() -> argparse.ArgumentParser:
         LR_WARMUP_MAX,
         REFINE_ITERATIONS,
         REFINE_LANDMARK_GROUPS,
+        REFINE_LANDMARK_ROBUST,
         REFINE_LANDMARK_WEIGHT,
         REFINE_PRIOR,
     )
@@ -277,6 +293,15 @@ def build_parser() -> argparse.ArgumentParser:
                         f"{REFINE_LANDMARK_WEIGHT}, times each group's: "
                         + ", ".join(f"{g} {w:g}" for g, w in REFINE_LANDMARK_GROUPS.items())
                         + "; a skin vertex's pull to the scan is 1; 0 leaves the term out)")
+    p.add_argument("--refine-landmark-groups", nargs="+", type=_group_weight, default=None, metavar="GROUP:WEIGHT",
+                   help="the ICP's landmark groups and their weights relative to --refine-landmark-weight (default "
+                        + " ".join(f"{g}:{w:g}" for g, w in REFINE_LANDMARK_GROUPS.items()) + "; others: the rest of "
+                        "the face mesh)")
+    p.add_argument("--refine-landmark-robust", nargs="*", type=_group_weight, default=None, metavar="GROUP:MM",
+                   help="the groups whose ICP landmarks are down-weighted the farther they stay off, and the distance "
+                        "in mm at which that halves their weight (default: "
+                        + (" ".join(f"{g}:{s * 1e3:g}" for g, s in REFINE_LANDMARK_ROBUST.items()) or "none")
+                        + "; given with no groups: none)")
     p.add_argument("--adaptive", type=float, default=None,
                    help=f"fraction of each step's surface samples drawn where the error is (default "
                         f"{ADAPTIVE_SAMPLING}; not in the paper, 0 = its plain area-uniform sampling)")

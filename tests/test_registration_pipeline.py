@@ -539,7 +539,12 @@ def test_nricp_landmark_term_places_the_lips_where_the_closest_points_cannot(tem
 
     from sphear_core.ops.proximity import ExactSurfaceProjector
     from sphear_core.registration.baselines import Similarity
-    from sphear_core.registration.pipeline import REFINE_LANDMARK_GROUPS, refine_landmark_pairs, refine_nricp
+    from sphear_core.registration.pipeline import (
+        N_FACE_MESH_POINTS,
+        REFINE_LANDMARK_GROUPS,
+        refine_landmark_pairs,
+        refine_nricp,
+    )
     from sphear_core.registration.prior import outer_skin
 
     ns = template.n_skin_vertices
@@ -554,9 +559,16 @@ def test_nricp_landmark_term_places_the_lips_where_the_closest_points_cannot(tem
     full[:ns] = moved
     marks = refine_landmark_pairs(template, template.landmark_points(full, "478"))
     groups = template.landmark_groups
-    assert len(marks[0]) == len({*groups["lips"], *groups["face_oval"]})  # register()'s groups, each its weight
+    assert len(marks) == 5 and len(marks[0]) == len({*groups["lips"], *groups["face_oval"]})  # register()'s groups
     assert (marks[3] == 1.0).sum() == len(groups["lips"])
-    assert (marks[3] == REFINE_LANDMARK_GROUPS["face_oval"]).sum() == len(groups["face_oval"])
+    oval = marks[3] == REFINE_LANDMARK_GROUPS["face_oval"]
+    assert oval.sum() == len(groups["face_oval"])
+    assert np.isinf(marks[4]).all()  # by default none is down-weighted (REFINE_LANDMARK_ROBUST)
+    # "others": every face-mesh point no other group given holds; robust scales per group
+    pairs = refine_landmark_pairs(template, template.landmark_points(full, "478"), groups={"lips": 1.0, "others": 0.5},
+                                  robust={"others": 2e-3})
+    assert len(pairs[0]) == N_FACE_MESH_POINTS and (pairs[3] == 0.5).sum() == N_FACE_MESH_POINTS - len(groups["lips"])
+    assert np.isinf(pairs[4][pairs[3] == 1.0]).all() and (pairs[4][pairs[3] == 0.5] == 2e-3).all()
     sim = Similarity(1.0, np.eye(3), np.zeros(3))
     start = np.linalg.norm(rest - moved, axis=1)[lips].mean()
     err = {}
@@ -580,12 +592,18 @@ def test_nricp_landmark_term_places_the_lips_where_the_closest_points_cannot(tem
         refine_landmark_pairs(template, np.zeros((468, 3)))
     with pytest.raises(InputError, match="landmark group 'lips'"):
         refine_landmark_pairs(template, template.landmark_points(full, "478"), groups={"lips": -1.0})
+    with pytest.raises(InputError, match="unknown landmark group 'chin'"):
+        refine_landmark_pairs(template, template.landmark_points(full, "478"), groups={"chin": 1.0})
+    for sc in (0.0, -1e-3, np.nan):
+        with pytest.raises(InputError, match="robust scale of landmark group 'nose'"):
+            refine_landmark_pairs(template, template.landmark_points(full, "478"), robust={"nose": sc})
+    with pytest.raises(InputError, match="scales must be"):
+        refine_nricp(template, ids, rest, S, G, sim, iterations=1, landmarks=(*marks[:4], np.zeros(len(marks[0]))))
     # each pair's own weight scales its rows as the term's weight does
     from sphear_core.registration.nricp import _landmark_rows
 
     vid, bary, pts = template.faces[marks[0]], marks[1], marks[2]
     one, own = _landmark_rows((vid, bary, pts), 10.0, ns), _landmark_rows((vid, bary, pts), 10.0 * marks[3], ns)
-    oval = marks[3] < 1.0
     assert np.allclose(own[0][~oval].toarray(), one[0][~oval].toarray()) and np.allclose(own[1][~oval], one[1][~oval])
     assert np.allclose(own[0][oval].toarray(), np.sqrt(marks[3][oval])[:, None] * one[0][oval].toarray())
     with pytest.raises(InputError, match="one per landmark"):
@@ -594,6 +612,46 @@ def test_nricp_landmark_term_places_the_lips_where_the_closest_points_cannot(tem
     P = template.landmark_points(full, "478")
     P[template.landmark_groups["lips"][:5]] = np.nan
     assert len(refine_landmark_pairs(template, P)[0]) == len(marks[0]) - 5
+
+
+def test_nricp_robust_landmarks_let_one_that_is_far_off_go(template):
+    """A landmark the scan and the prior keep far from its point is down-weighted round by round
+    (REFINE_LANDMARK_ROBUST: a Cauchy weight 1 / (1 + (r / s)^2)): on the template's own surface, one
+    nose landmark put 8 mm to the side drags the skin there after it at full weight, and hardly
+    with a 1 mm scale, while the others, where they belong, keep the skin in place either way."""
+    import trimesh
+
+    from sphear_core.registration.baselines import Similarity
+    from sphear_core.registration.nricp import _landmark_rows, _robust_rows
+    from sphear_core.registration.pipeline import refine_landmark_pairs, refine_nricp
+    from sphear_core.registration.prior import outer_skin
+
+    ns = template.n_skin_vertices
+    rest = template.vertices[:ns].astype(np.float64)
+    ids, _ = outer_skin(template)
+    S, G = trimesh.remesh.subdivide(rest, template.faces[template.skin_faces])
+    P = template.landmark_points(template.vertices, "478").astype(np.float64)
+    nose = template.landmark_groups["nose"]
+    off = nose[0]
+    P[off] += np.array([0.008, 0.0, 0.0])
+    sim = Similarity(1.0, np.eye(3), np.zeros(3))
+    face, bary = template.landmarks478
+    at = template.faces[face[off]][np.argmax(bary[off])]  # the skin vertex nearest the displaced point
+    moved = {}
+    for robust in (None, {"nose": 1e-3}):
+        marks = refine_landmark_pairs(template, P, groups={"nose": 1.0}, robust=robust)
+        out = refine_nricp(template, ids, rest, S, G, sim, iterations=4, landmarks=marks, landmark_weight=30.0)
+        moved[robust is None] = np.linalg.norm(out - rest, axis=1)
+    assert moved[True][at] > 1e-3 and moved[False][at] < 0.25 * moved[True][at], (moved[True][at], moved[False][at])
+    far = np.linalg.norm(rest - rest[at], axis=1) > 0.03
+    assert moved[False][far].mean() < 1e-4 and moved[True][far].mean() < 1e-4
+    # the rows: each landmark's weight times its Cauchy weight at its distance
+    vid, pts = template.faces[face[nose]], P[nose]
+    unit = _landmark_rows((vid, bary[nose], pts), 1.0, ns)
+    rows, targets = _robust_rows(rest, unit, np.full(len(nose), np.sqrt(30.0)), np.full(len(nose), 1e-3))
+    r = np.linalg.norm(unit[0] @ rest - unit[1], axis=1)
+    assert r[0] > 7e-3 and np.allclose(targets, np.sqrt(30.0 / (1 + (r / 1e-3) ** 2))[:, None] * pts)
+    assert np.allclose(rows.toarray(), np.sqrt(30.0 / (1 + (r / 1e-3) ** 2))[:, None] * unit[0].toarray())
 
 
 def test_deformation_prior_leaves_similarities_alike_and_charges_a_bend():
@@ -666,6 +724,11 @@ def test_register_refuses_bad_refine_iterations_before_training(template):
     for bad in (-1.0, np.nan, "3"):
         with pytest.raises(InputError, match="refine_landmark_weight"):
             register(V, F, template=template, landmarks=np.zeros((478, 3)), refine_landmark_weight=bad, steps=1)
+    for bad, what in (({"refine_landmark_groups": {"chin": 1.0}}, "unknown landmark group 'chin'"),
+                      ({"refine_landmark_groups": {"lips": -1.0}}, "weight of landmark group 'lips'"),
+                      ({"refine_landmark_robust": {"nose": 0.0}}, "robust scale of landmark group 'nose'")):
+        with pytest.raises(InputError, match=what):
+            register(V, F, template=template, landmarks=np.zeros((478, 3)), steps=1, **bad)
 
 
 def test_register_trains_with_its_documented_defaults_and_takes_overrides(template):
@@ -688,14 +751,19 @@ def test_register_trains_with_its_documented_defaults_and_takes_overrides(templa
     cfg = register(V, F, steps=12, w_def=0.0, adaptive_sampling=0.0, lr_warmup=0, **kw).embedding.info["config"]
     assert (cfg["w_def"], cfg["adaptive_sampling"], cfg["lr_warmup"]) == (0.0, 0.0, 0)
     # the ICP's landmark term: none without the ICP (above), on by default with it, and recorded
-    from sphear_core.registration.pipeline import REFINE_LANDMARK_GROUPS, REFINE_LANDMARK_WEIGHT
+    from sphear_core.registration.pipeline import (
+        REFINE_LANDMARK_GROUPS,
+        REFINE_LANDMARK_ROBUST,
+        REFINE_LANDMARK_WEIGHT,
+    )
 
     assert reg.metrics["refine_landmarks"] is None
     kw.update(refine_iterations=1)
     rec = register(V, F, steps=12, **kw).metrics["refine_landmarks"]
     groups = template.landmark_groups
     assert rec == {"groups": {"lips": 1.0, "face_oval": REFINE_LANDMARK_GROUPS["face_oval"]},
-                   "weight": REFINE_LANDMARK_WEIGHT, "pairs": len({*groups["lips"], *groups["face_oval"]})}
+                   "robust_m": {}, "weight": REFINE_LANDMARK_WEIGHT, "pairs": len({*groups["lips"], *groups["face_oval"]})}
+    assert REFINE_LANDMARK_ROBUST == {}
 
 
 def test_register_cli_paper_mode_and_training_overrides(tmp_path, template):
@@ -721,6 +789,13 @@ def test_register_cli_paper_mode_and_training_overrides(tmp_path, template):
     m = json.loads((tmp_path / "opts" / "metrics.json").read_text())
     assert m["warm_start"] and list(m["stage_seconds"]) == ["checking the scan", "training",
                                                             "projection onto the scan", "metrics"]
+    # the ICP's landmark groups and robust scales (mm on the command line), as register() records them
+    assert main(base + ["--out", str(tmp_path / "groups"), "--refine-iterations", "1",
+                        "--refine-landmark-groups", "nose:2", "lips:0.5", "--refine-landmark-robust", "nose:2"]) == 0
+    m = json.loads((tmp_path / "groups" / "metrics.json").read_text())
+    groups = template.landmark_groups
+    assert m["refine_landmarks"] == {"groups": {"nose": 2.0, "lips": 0.5}, "robust_m": {"nose": 0.002}, "weight": 10.0,
+                                     "pairs": len(groups["nose"]) + len(groups["lips"])}
 
 
 def test_register_cli_defaults_are_register_defaults():
@@ -731,6 +806,12 @@ def test_register_cli_defaults_are_register_defaults():
     a = build_parser().parse_args(["register", "--scan", "s.ply", "--out", "o"])
     assert a.refine_iterations == REFINE_ITERATIONS and a.adaptive is None and a.lr_warmup is None
     assert a.steps == 10000 and a.project == "scan" and a.units == "auto" and a.orientation == "auto"
+    assert a.refine_landmark_groups is None and a.refine_landmark_robust is None  # register()'s own
+    a = build_parser().parse_args(["register", "--scan", "s.ply", "--out", "o", "--refine-landmark-robust"])
+    assert a.refine_landmark_robust == []  # given with none: none down-weighted
+    for bad in ("lips", "lips:x", ":1"):
+        with pytest.raises(SystemExit):
+            build_parser().parse_args(["register", "--scan", "s.ply", "--out", "o", "--refine-landmark-groups", bad])
 
 
 def test_axis_orientations_are_the_24_rotations_in_search_order():

@@ -43,12 +43,23 @@ def check_weights(w, k: int, name: str) -> np.ndarray:
     return w.astype(np.float64)
 
 
+def check_scales(s, k: int, name: str) -> np.ndarray:
+    """``s`` as k float scales, one per landmark; refused, by ``name``, unless each is a number > 0 (inf: none)."""
+    s = np.asarray(s)
+    if (s.shape != (k,) or not np.issubdtype(s.dtype, np.number) or s.dtype == bool
+            or np.isnan(s).any() or not np.all(s > 0)):
+        raise InputError(f"{name} must be {k} numbers > 0 (inf: not down-weighted), one per landmark, got shape "
+                         f"{s.shape} {s.dtype}")
+    return s.astype(np.float64)
+
+
 def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: int = 12,
                  stiffness=(30.0, 1.0), exclude_faces: np.ndarray | None = None,
                  cover: tuple[np.ndarray, np.ndarray] | None = None, point_weight: float | None = None,
                  prior: str = "laplacian", identity_weight: float = IDENTITY_WEIGHT,
                  landmarks: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
-                 landmark_weight: float | np.ndarray = 1.0) -> np.ndarray:
+                 landmark_weight: float | np.ndarray = 1.0,
+                 landmark_scale: float | np.ndarray | None = None) -> np.ndarray:
     """Non-rigid ICP of the template skin ``x`` (Vs, 3) onto a surface (``proj``: a surface
     projector, in the template frame), its vertices ``ids`` pulled to their closest points.
 
@@ -74,6 +85,10 @@ def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: 
     point-to-point pull is 1; ``landmark_weight`` one number, or one per landmark (K,)), where the
     closest points cannot say where on the scan a part goes (an open mouth's lips,
     :func:`sphear_core.registration.pipeline.refine_nricp`).
+    ``landmark_scale`` (m; one number, or one per landmark, ``inf`` for none; None: none): each round
+    a landmark's weight is multiplied by ``1 / (1 + (r / s)^2)``, ``r`` its distance from its point
+    at the current skin (iteratively reweighted least squares of a Cauchy loss), so that a landmark
+    the scan and the prior keep far from its point pulls less than one they agree with.
     Returns the deformed skin.
     """
     from scipy.sparse import csr_matrix, diags, hstack, vstack
@@ -118,6 +133,14 @@ def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: 
         outer_F = faces[inside[faces].all(1)]
         interior = ~_border_faces(outer_F, n)  # outer-skin faces off its border (neck, openings)
     marks = _landmark_rows(landmarks, landmark_weight, n)
+    robust = None
+    if marks is not None and landmark_scale is not None:
+        unit = _landmark_rows(landmarks, 1.0, n)  # the rows unweighted, for the residuals
+        k = len(unit[1])
+        scale = check_scales(np.broadcast_to(landmark_scale, (k,)) if np.ndim(landmark_scale) == 0 else landmark_scale,
+                             k, "landmark_scale")
+        w = np.broadcast_to(np.asarray(landmark_weight, np.float64), (k,))
+        robust = (unit, np.sqrt(w), scale)
     reuse: dict = {}  # the point-to-plane rounds' preconditioner
     for it in range(iterations):
         lam = stiffness[0] * (stiffness[1] / stiffness[0]) ** (it / max(iterations - 1, 1))
@@ -129,7 +152,8 @@ def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: 
             gate &= ~exclude_faces[f]
         C, points = _coverage_rows(x, outer_F, interior, *cover) if cover is not None else (None, None)
         if marks is not None:
-            C, points = marks if C is None else (vstack([C, marks[0]]).tocsr(), np.concatenate([points, marks[1]]))
+            rows = marks if robust is None else _robust_rows(x, *robust)
+            C, points = rows if C is None else (vstack([C, rows[0]]).tocsr(), np.concatenate([points, rows[1]]))
         if C is not None and N > n:
             C = hstack([C, csr_matrix((C.shape[0], N - n))]).tocsr()
         if point_weight is None:
@@ -176,6 +200,17 @@ def _landmark_rows(landmarks, weight, n: int):
     w = np.broadcast_to(np.sqrt(np.asarray(weight, np.float64)), (k,))[:, None]
     rows = csr_matrix(((w * bary).ravel(), (np.repeat(np.arange(k), 3), vid.ravel())), shape=(k, n))
     return rows, w * pts.astype(np.float64)
+
+
+def _robust_rows(x: np.ndarray, unit, root_weight: np.ndarray, scale: np.ndarray):
+    """The landmark term's rows and targets for the skin ``x``: the unweighted ones ``unit`` (as
+    :func:`_landmark_rows` gives them with weight 1) scaled by the root of each landmark's weight
+    times its Cauchy weight ``1 / (1 + (r / scale)^2)`` at its distance ``r`` (``scale`` inf: 1)."""
+    from scipy.sparse import diags
+
+    r = np.linalg.norm(unit[0] @ x - unit[1], axis=1)
+    f = root_weight / np.sqrt(1.0 + (r / scale) ** 2)
+    return (diags(f) @ unit[0]).tocsr(), f[:, None] * unit[1]
 
 
 def _fourth_vertices(x: np.ndarray, faces: np.ndarray) -> np.ndarray:

@@ -61,9 +61,18 @@ REFINE_PRIOR = "deformation"
 # expressions 100, 101, 126 (jawOpen), 139 (mouthPucker)), from their saved SR results: face correspondence,
 # neutral / expressions, lips at 0 / 3 / 10: 1.542 / 1.807, 1.510 / 1.710, 1.506 / 1.677 mm; with the face oval
 # at 0.5 / 1 / 3 (relative 0.05 / 0.1 / 0.3): 1.416 / 1.644, 1.471 / 1.655, 1.650 / 1.776 mm
-# (docs/registration.md, item 8, *Its landmarks*).
+# (docs/registration.md, item 8, *Its landmarks*). Other groups, or "others" (OTHER_LANDMARKS: every face-mesh
+# point no other named group holds), can be given (register(refine_landmark_groups=)), and any group down-weighted
+# each round by 1 / (1 + (r / s)^2) at its distance r from its scan landmark (REFINE_LANDMARK_ROBUST {group: s in
+# m}; register(refine_landmark_robust=)). Stop 27 tried every face-mesh point at the lips' weight, it and the oval
+# down-weighted at s = 1 mm: on the six heads above 1.416 / 1.644 -> 1.167 / 1.537 mm, but on the 10 clean ICT
+# benchmark targets, held out, neutral 1.355 -> 1.416 and expressions 1.667 -> 1.671 mm, lower on 4 of 10, so
+# the default stays without it (docs/registration.md, *Every face-mesh point, down-weighted*).
 REFINE_LANDMARK_GROUPS = {"lips": 1.0, "face_oval": 0.05}
 REFINE_LANDMARK_WEIGHT = 10.0
+REFINE_LANDMARK_ROBUST: dict[str, float] = {}
+OTHER_LANDMARKS = "others"  # in REFINE_LANDMARK_GROUPS: every face-mesh point no other group there holds
+N_FACE_MESH_POINTS = 468  # FaceMesh's face-mesh points (0-467); 468-477 are the irises
 COVER_POINTS = 65536  # scan points at most that the ICP's coverage term looks at (refine_nricp)
 TEXTURE_MAX_SIDE = 2048  # larger scan textures are box-filtered down for the landmark renders (512 px views)
 MAX_TRAIN_FACES = 2_000_000  # larger scans are subsampled to a point set for training
@@ -631,8 +640,8 @@ def project_registration(template, vertices, scan_V, scan_F, **options):
 def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10000, seed: int = 0,
              device="cpu", refine_landmarks="snap", template_landmarks="auto", prior="default",
              project="scan", refine_iterations: int = REFINE_ITERATIONS, refine_prior: str = REFINE_PRIOR,
-             refine_landmark_weight: float = REFINE_LANDMARK_WEIGHT,
-             progress_callback=None, name: str = "scan",
+             refine_landmark_weight: float = REFINE_LANDMARK_WEIGHT, refine_landmark_groups: dict | None = None,
+             refine_landmark_robust: dict | None = None, progress_callback=None, name: str = "scan",
              colors: ScanColors | None = None, stage_callback=None, orientation: str = "auto",
              units: str = "auto", landmark_correction: bool = True, **train_options) -> Registration:
     """Register the template's skin to a scan.
@@ -672,7 +681,11 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
     "deformation" or "laplacian" (:func:`.nricp.nricp_deform`). ``refine_landmark_weight`` (default
     :data:`REFINE_LANDMARK_WEIGHT`; 0 leaves the term out): the ICP also pulls the template's lips
     landmarks and, a twentieth as hard, its face oval's (:data:`REFINE_LANDMARK_GROUPS`, paired as in
-    L_lmks) to the scan's.
+    L_lmks) to the scan's. ``refine_landmark_groups`` ({group: weight relative to
+    ``refine_landmark_weight``}, "others" for the rest of the face mesh; default
+    :data:`REFINE_LANDMARK_GROUPS`) and ``refine_landmark_robust`` ({group: scale in m}: its landmarks
+    pull less round by round the farther they stay off; default :data:`REFINE_LANDMARK_ROBUST`, none)
+    change them (:func:`refine_landmark_pairs`).
     ``progress_callback(step, steps, losses)`` follows the training; ``stage_callback(text)`` is
     told each stage as it starts ("checking the scan", "landmarks: ...", "training", "non-rigid
     ICP", "projection onto the scan", "metrics"), and ``metrics["stage_seconds"]`` records them.
@@ -709,6 +722,10 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
     stages = _Stages(stage_callback)
     stages.start("checking the scan")
     tpl = template or default_template()
+    lm_groups = dict(REFINE_LANDMARK_GROUPS if refine_landmark_groups is None else refine_landmark_groups)
+    lm_robust = dict(REFINE_LANDMARK_ROBUST if refine_landmark_robust is None else refine_landmark_robust)
+    if refine_iterations and refine_landmark_weight > 0:  # bad groups: refused now, not after the training
+        refine_landmark_pairs(tpl, np.zeros((478, 3)), None, lm_groups, lm_robust)
     V, F, rep, used, kept = _prepare_scan(scan_V, scan_F, name, units)
     if colors is not None:  # against the scan as given, then cut as the scan was
         colors = colors.checked(len(scan_V), len(scan_F), name).subset(used, kept)
@@ -799,7 +816,8 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
     if refine_iterations:
         stages.start("non-rigid ICP")
         if refine_landmark_weight > 0:  # the template side as L_lmks has it
-            marks = refine_landmark_pairs(tpl, P, fm_landmarks if template_landmarks == "facemesh" else None)
+            marks = refine_landmark_pairs(tpl, P, fm_landmarks if template_landmarks == "facemesh" else None,
+                                          lm_groups, lm_robust)
         R_outer = refine_nricp(tpl, outer_ids, extend_into_sockets(tpl, outer_ids, R_outer), V, F, sim,
                                iterations=refine_iterations, prior=refine_prior, landmarks=marks,
                                landmark_weight=refine_landmark_weight)[outer_ids]
@@ -822,7 +840,7 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
         "refine_iterations": int(refine_iterations),
         "refine_stiffness": list(REFINE_STIFFNESS), "refine_point_weight": REFINE_POINT_WEIGHT,
         "refine_prior": refine_prior,
-        "refine_landmarks": None if marks is None else {"groups": dict(REFINE_LANDMARK_GROUPS),
+        "refine_landmarks": None if marks is None else {"groups": lm_groups, "robust_m": lm_robust,
                                                         "weight": float(refine_landmark_weight), "pairs": len(marks[0])},
         "scan_report": {k: v for k, v in rep.__dict__.items()},
         "template_hash": tpl.hash,
@@ -855,11 +873,16 @@ def _check_refine_iterations(n) -> None:
         raise InputError(f"refine_iterations must be an integer >= 0, got {n!r}")
 
 
-def refine_landmark_pairs(template, P: np.ndarray, surface_landmarks=None, groups=REFINE_LANDMARK_GROUPS):
-    """``(face, bary, points, weights)`` for :func:`refine_nricp`'s landmark term: the template's
-    points of the FaceMesh landmark ``groups`` and the scan's landmarks ``P`` (478, 3) of the same
-    index, and each pair's weight relative to the term's (``groups`` {name: relative weight}, or
-    names, each then 1). ``surface_landmarks`` (a
+def refine_landmark_pairs(template, P: np.ndarray, surface_landmarks=None, groups=REFINE_LANDMARK_GROUPS,
+                          robust=REFINE_LANDMARK_ROBUST):
+    """``(face, bary, points, weights, scales)`` for :func:`refine_nricp`'s landmark term: the
+    template's points of the FaceMesh landmark ``groups`` and the scan's landmarks ``P`` (478, 3) of
+    the same index, each pair's weight relative to the term's (``groups`` {name: relative weight},
+    or names, each then 1; the name "others" stands for every face-mesh point, 0-467, that no other
+    named group holds) and its robust scale (``robust`` {name: scale}, in m in the template's frame,
+    where the ICP runs; a pair of a group
+    not in it: inf, never down-weighted; see :func:`~sphear_core.registration.nricp.nricp_deform`'s
+    ``landmark_scale``). ``surface_landmarks`` (a
     :class:`~sphear_core.landmarks.template_facemesh.SurfaceLandmarks`, as register's L_lmks uses
     them with ``template_landmarks="facemesh"``: where FaceMesh finds them on the template, its
     reliable ones) are the template's points; None: its defined ones. Pairs missing on either side
@@ -874,13 +897,29 @@ def refine_landmark_pairs(template, P: np.ndarray, surface_landmarks=None, group
     else:
         face, bary, valid = surface_landmarks.face, surface_landmarks.bary, surface_landmarks.valid
     relative = groups if isinstance(groups, dict) else dict.fromkeys(groups, 1.0)
+    robust = dict(robust or {})
+    for g in (*relative, *robust):
+        if g != OTHER_LANDMARKS and g not in template.landmark_groups:
+            raise InputError(f"unknown landmark group {g!r}; the template has {sorted(template.landmark_groups)} "
+                             f"and {OTHER_LANDMARKS!r}")
+    members = {g: template.landmark_groups[g] for g in (*relative, *robust) if g != OTHER_LANDMARKS}
+    if OTHER_LANDMARKS in relative or OTHER_LANDMARKS in robust:
+        named = np.zeros(len(face), bool)
+        named[[i for g in relative if g != OTHER_LANDMARKS for i in template.landmark_groups[g]]] = True
+        named[N_FACE_MESH_POINTS:] = True  # the irises are no face-mesh point
+        members[OTHER_LANDMARKS] = np.nonzero(~named)[0]
     weight = np.zeros(len(face))
     for g, w in relative.items():
         check_weight(w, f"the weight of landmark group {g!r}")
-        ids = template.landmark_groups[g]
-        weight[ids] = np.maximum(weight[ids], w)
+        weight[members[g]] = np.maximum(weight[members[g]], w)
+    scale = np.full(len(face), np.inf)
+    for g, sc in robust.items():
+        check_weight(sc, f"the robust scale of landmark group {g!r}")
+        if not sc > 0:
+            raise InputError(f"the robust scale of landmark group {g!r} must be > 0 (leave the group out for none)")
+        scale[members[g]] = np.minimum(scale[members[g]], sc)
     keep = (weight > 0) & valid & np.isfinite(P).all(1)
-    return np.asarray(face)[keep], np.asarray(bary)[keep], P[keep], weight[keep]
+    return np.asarray(face)[keep], np.asarray(bary)[keep], P[keep], weight[keep], scale[keep]
 
 
 def _check_refine_prior(prior) -> None:
@@ -917,7 +956,7 @@ def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int
     """
     from sphear_core.ops.proximity import ExactSurfaceProjector
     from sphear_core.ops.topology import vertex_normals
-    from sphear_core.registration.nricp import check_weight, check_weights, nricp_deform
+    from sphear_core.registration.nricp import check_scales, check_weight, check_weights, nricp_deform
     from sphear_core.registration.projection import _border_faces
 
     ns = template.n_skin_vertices
@@ -943,10 +982,10 @@ def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int
         if len(pick) > n_cover:
             pick = np.sort(np.random.default_rng(0).choice(pick, n_cover, replace=False))
         pts = (V[pick], vertex_normals(V, scan_F)[pick])
-    marks = None
+    marks = landmark_scale = None
     if landmarks is not None:
-        if len(landmarks) not in (3, 4):
-            raise InputError("landmarks must be (face (K,), bary (K, 3), points (K, 3)[, weights (K,)])")
+        if len(landmarks) not in (3, 4, 5):
+            raise InputError("landmarks must be (face (K,), bary (K, 3), points (K, 3)[, weights (K,)[, scales (K,)]])")
         face, bary, P = (np.asarray(a) for a in landmarks[:3])
         if face.ndim != 1 or not np.issubdtype(face.dtype, np.integer) or (
                 len(face) and (face.min() < 0 or face.max() >= len(template.faces))):
@@ -954,13 +993,17 @@ def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int
         check_shape(bary, "landmark bary", (len(face), 3))
         check_shape(P, "landmark points", (len(face), 3))
         own = np.ones(len(face)) if len(landmarks) == 3 else check_weights(landmarks[3], len(face), "landmarks: weights")
+        scales = np.full(len(face), np.inf) if len(landmarks) < 5 else check_scales(landmarks[4], len(face),
+                                                                                     "landmarks: scales")
         check_weight(landmark_weight, "landmark_weight")
         keep = np.isfinite(P.astype(np.float64)).all(1)
         marks = (template.faces[face[keep]], bary[keep], sim.apply(P[keep].astype(np.float64)))
         landmark_weight = float(landmark_weight) * own[keep]
+        landmark_scale = scales[keep] if np.isfinite(scales[keep]).any() else None
     x = nricp_deform(template, proj, sim.apply(np.asarray(R, np.float64)[:ns]), np.asarray(outer_ids),
                      iterations=iterations, stiffness=tuple(stiff), exclude_faces=border, cover=pts,
-                     point_weight=point_weight, prior=prior, landmarks=marks, landmark_weight=landmark_weight)
+                     point_weight=point_weight, prior=prior, landmarks=marks, landmark_weight=landmark_weight,
+                     landmark_scale=landmark_scale)
     return sim.invert(x)
 
 
