@@ -615,8 +615,9 @@ def test_nricp_landmark_term_places_the_lips_where_the_closest_points_cannot(tem
 
 
 def test_nricp_robust_landmarks_let_one_that_is_far_off_go(template):
-    """A landmark the scan and the prior keep far from its point is down-weighted round by round
-    (REFINE_LANDMARK_ROBUST: a Cauchy weight 1 / (1 + (r / s)^2)): on the template's own surface, one
+    """With a robust scale (register(refine_landmark_robust=); none by default) a landmark the scan and
+    the prior keep far from its point is down-weighted round by round, by the Cauchy weight
+    1 / (1 + (r / s)^2): on the template's own surface, one
     nose landmark put 8 mm to the side drags the skin there after it at full weight, and hardly
     with a 1 mm scale, while the others, where they belong, keep the skin in place either way."""
     import trimesh
