@@ -34,23 +34,22 @@ def check_weight(w, name: str) -> None:
         raise InputError(f"{name} must be a number >= 0, got {w!r}")
 
 
+def _per_landmark(a, k: int, name: str, ok, rule: str) -> np.ndarray:
+    """``a`` as k floats, one per landmark; refused, by ``name``, unless it is k numbers each passing ``ok``."""
+    a = np.asarray(a)
+    if a.shape != (k,) or not np.issubdtype(a.dtype, np.number) or a.dtype == bool or not np.all(ok(a)):
+        raise InputError(f"{name} must be {k} numbers {rule}, one per landmark, got shape {a.shape} {a.dtype}")
+    return a.astype(np.float64)
+
+
 def check_weights(w, k: int, name: str) -> np.ndarray:
     """``w`` as k float weights, one per item; refused, by ``name``, unless it is k finite numbers >= 0."""
-    w = np.asarray(w)
-    if (w.shape != (k,) or not np.issubdtype(w.dtype, np.number) or w.dtype == bool
-            or not np.all(np.isfinite(w) & (w >= 0))):
-        raise InputError(f"{name} must be {k} numbers >= 0, one per landmark, got shape {w.shape} {w.dtype}")
-    return w.astype(np.float64)
+    return _per_landmark(w, k, name, lambda a: np.isfinite(a) & (a >= 0), ">= 0")
 
 
 def check_scales(s, k: int, name: str) -> np.ndarray:
     """``s`` as k float scales, one per landmark; refused, by ``name``, unless each is a number > 0 (inf: none)."""
-    s = np.asarray(s)
-    if (s.shape != (k,) or not np.issubdtype(s.dtype, np.number) or s.dtype == bool
-            or np.isnan(s).any() or not np.all(s > 0)):
-        raise InputError(f"{name} must be {k} numbers > 0 (inf: not down-weighted), one per landmark, got shape "
-                         f"{s.shape} {s.dtype}")
-    return s.astype(np.float64)
+    return _per_landmark(s, k, name, lambda a: ~np.isnan(a) & (a > 0), "> 0 (inf: not down-weighted)")
 
 
 def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: int = 12,

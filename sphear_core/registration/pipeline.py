@@ -725,7 +725,7 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
     lm_groups = dict(REFINE_LANDMARK_GROUPS if refine_landmark_groups is None else refine_landmark_groups)
     lm_robust = dict(REFINE_LANDMARK_ROBUST if refine_landmark_robust is None else refine_landmark_robust)
     if refine_iterations and refine_landmark_weight > 0:  # bad groups: refused now, not after the training
-        refine_landmark_pairs(tpl, np.zeros((478, 3)), None, lm_groups, lm_robust)
+        check_landmark_groups(tpl, lm_groups, lm_robust)
     V, F, rep, used, kept = _prepare_scan(scan_V, scan_F, name, units)
     if colors is not None:  # against the scan as given, then cut as the scan was
         colors = colors.checked(len(scan_V), len(scan_F), name).subset(used, kept)
@@ -887,8 +887,6 @@ def refine_landmark_pairs(template, P: np.ndarray, surface_landmarks=None, group
     them with ``template_landmarks="facemesh"``: where FaceMesh finds them on the template, its
     reliable ones) are the template's points; None: its defined ones. Pairs missing on either side
     are left out."""
-    from sphear_core.registration.nricp import check_weight
-
     P = np.asarray(P, np.float64)
     check_shape(P, "landmarks", (478, 3))
     if surface_landmarks is None:
@@ -896,12 +894,7 @@ def refine_landmark_pairs(template, P: np.ndarray, surface_landmarks=None, group
         valid = np.ones(len(face), bool)
     else:
         face, bary, valid = surface_landmarks.face, surface_landmarks.bary, surface_landmarks.valid
-    relative = groups if isinstance(groups, dict) else dict.fromkeys(groups, 1.0)
-    robust = dict(robust or {})
-    for g in (*relative, *robust):
-        if g != OTHER_LANDMARKS and g not in template.landmark_groups:
-            raise InputError(f"unknown landmark group {g!r}; the template has {sorted(template.landmark_groups)} "
-                             f"and {OTHER_LANDMARKS!r}")
+    relative, robust = check_landmark_groups(template, groups, robust)
     members = {g: template.landmark_groups[g] for g in (*relative, *robust) if g != OTHER_LANDMARKS}
     if OTHER_LANDMARKS in relative or OTHER_LANDMARKS in robust:
         named = np.zeros(len(face), bool)
@@ -910,16 +903,33 @@ def refine_landmark_pairs(template, P: np.ndarray, surface_landmarks=None, group
         members[OTHER_LANDMARKS] = np.nonzero(~named)[0]
     weight = np.zeros(len(face))
     for g, w in relative.items():
-        check_weight(w, f"the weight of landmark group {g!r}")
         weight[members[g]] = np.maximum(weight[members[g]], w)
     scale = np.full(len(face), np.inf)
+    for g, sc in robust.items():
+        scale[members[g]] = np.minimum(scale[members[g]], sc)
+    keep = (weight > 0) & valid & np.isfinite(P).all(1)
+    return np.asarray(face)[keep], np.asarray(bary)[keep], P[keep], weight[keep], scale[keep]
+
+
+def check_landmark_groups(template, groups, robust) -> tuple[dict, dict]:
+    """``(groups, robust)`` of :func:`refine_landmark_pairs` as two dicts ({name: relative weight},
+    {name: scale}; plain names weigh 1), refused by the group's name when a group is unknown (neither
+    the template's nor "others"), a weight is not a number >= 0 or a scale not one > 0."""
+    from sphear_core.registration.nricp import check_weight
+
+    relative = dict(groups) if isinstance(groups, dict) else dict.fromkeys(groups, 1.0)
+    robust = dict(robust or {})
+    for g in (*relative, *robust):
+        if g != OTHER_LANDMARKS and g not in template.landmark_groups:
+            raise InputError(f"unknown landmark group {g!r}; the template has {sorted(template.landmark_groups)} "
+                             f"and {OTHER_LANDMARKS!r}")
+    for g, w in relative.items():
+        check_weight(w, f"the weight of landmark group {g!r}")
     for g, sc in robust.items():
         check_weight(sc, f"the robust scale of landmark group {g!r}")
         if not sc > 0:
             raise InputError(f"the robust scale of landmark group {g!r} must be > 0 (leave the group out for none)")
-        scale[members[g]] = np.minimum(scale[members[g]], sc)
-    keep = (weight > 0) & valid & np.isfinite(P).all(1)
-    return np.asarray(face)[keep], np.asarray(bary)[keep], P[keep], weight[keep], scale[keep]
+    return relative, robust
 
 
 def _check_refine_prior(prior) -> None:
@@ -947,11 +957,13 @@ def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int
     slide along them (:func:`~sphear_core.registration.nricp.nricp_deform`); None pulls it to the
     closest points themselves. ``prior`` (default :data:`REFINE_PRIOR`): the smoothness prior,
     "deformation" (deformation gradients) or "laplacian" (the template's Laplacian coordinates).
-    ``landmarks`` ``(face (K,), bary (K, 3), points (K, 3)[, weights (K,)])``: template surface
-    points (faces of ``template.faces`` on the skin, barycentric) and the scan landmarks they belong
-    at (scan coordinates; rows with a NaN point are left out), each pulled there with
+    ``landmarks`` ``(face (K,), bary (K, 3), points (K, 3)[, weights (K,)[, scales (K,)]])``: template
+    surface points (faces of ``template.faces`` on the skin, barycentric) and the scan landmarks they
+    belong at (scan coordinates; rows with a NaN point are left out), each pulled there with
     ``landmark_weight`` (default :data:`REFINE_LANDMARK_WEIGHT`; a skin vertex's own pull to the scan
-    is 1) times its own weight (default 1; :func:`refine_landmark_pairs` gives them).
+    is 1) times its own weight (default 1), down-weighted round by round at its robust scale (m in the
+    template frame; default inf, never; see :func:`~sphear_core.registration.nricp.nricp_deform`'s
+    ``landmark_scale``); :func:`refine_landmark_pairs` gives both.
     Returns the refined skin vertices in scan coordinates.
     """
     from sphear_core.ops.proximity import ExactSurfaceProjector
