@@ -118,15 +118,29 @@ def cmd_template_landmarks(args) -> int:
 
 
 def cmd_landmark_correction(args) -> int:
-    from sphear_core.landmarks.correction import ASSET, TRAIN_COUNTS, build_correction, save_correction
+    from sphear_core.landmarks.correction import (ASSET, TRAIN_COUNTS, build_correction, fit_training_scans,
+                                                  load_correction, save_correction, training_scans)
     from sphear_core.template.template import load_template
 
     tpl = load_template(args.template)
-    model = build_correction(tpl, args.work, counts={v: getattr(args, v) for v in TRAIN_COUNTS}, progress=print)
+    if args.from_model:
+        old = load_correction(tpl, args.from_model)
+        if old.info.get("mirrored"):
+            raise SystemExit(f"{args.from_model} was fitted with mirror images already; refit from the renders (--work)")
+        P, G = training_scans(old)
+        info = {k: old.info[k] for k in ("heads", "first_index", "source") if k in old.info}
+        model = fit_training_scans(tpl, P, G, mirror=not args.no_mirror,
+                                   info={**info, "refitted_from": Path(args.from_model).name})
+    elif args.work:
+        model = build_correction(tpl, args.work, counts={v: getattr(args, v) for v in TRAIN_COUNTS},
+                                 mirror=not args.no_mirror, progress=print)
+    else:
+        raise SystemExit("landmark-correction needs --work DIR (render the training heads) or --from-model FILE")
     out = save_correction(args.out or ASSET, tpl, model)
     cv = model.info["cross_validation_mm"]
-    print(f"wrote {out}: {len(model.points)} points, {model.info['n_train']} heads; held-out landmark error "
-          f"{cv['as detected']:.3f} mm as detected, {cv[str(model.info['ridge'])]:.3f} mm corrected")
+    mirrored = " and their mirror images" if model.info["mirrored"] else ""
+    print(f"wrote {out}: {len(model.points)} points, {model.info['scans']} heads{mirrored}; held-out landmark "
+          f"error {cv['as detected']:.3f} mm as detected, {cv[str(model.info['ridge'])]:.3f} mm corrected")
     return 0
 
 
@@ -250,7 +264,11 @@ def build_parser() -> argparse.ArgumentParser:
     for variant, n in TRAIN_COUNTS.items():
         p.add_argument(f"--{variant}", type=int, default=n, help=f"{variant} heads per kind (neutral, expression); "
                        f"default {n}")
-    p.add_argument("--work", required=True, help="folder for the training heads' landmarks (resumable)")
+    p.add_argument("--work", default=None, help="folder for the training heads' landmarks (resumable)")
+    p.add_argument("--from-model", default=None, help="refit from the training scans a model file holds "
+                   "(landmark_correction.training_scans) instead of rendering them")
+    p.add_argument("--no-mirror", action="store_true",
+                   help="train on the heads as they are only, not also on their mirror images")
     p.add_argument("--out", default=None, help="default: the committed asset")
     p.set_defaults(func=cmd_landmark_correction)
     p = sub.add_parser("register", help="register the template to a scan (or a folder of scans, resumable)")

@@ -37,6 +37,73 @@ def test_the_regression_learns_a_detectors_systematic_error_and_cross_validation
     assert np.mean(held) < 0.3 * np.mean(raw)
 
 
+def test_the_facemesh_mirror_map_pairs_the_sides_and_mirrored_scans_teach_the_other_side():
+    """facemesh_mirror pairs each FaceMesh point with its partner across the face (the midline's with
+    themselves); on a toy whose shape space holds each shape's mirror image, training on the scans
+    and their mirror images halves what the few scans alone leave of the held-out error."""
+    from sphear_core.template.sources import load_mediapipe_canonical
+
+    j = lc.facemesh_mirror()
+    C, _ = load_mediapipe_canonical()
+    assert j.shape == (478,) and np.array_equal(j[j], np.arange(478))
+    assert np.allclose(C[j] * [-1, 1, 1], C, atol=1e-9)
+    mid = np.abs(C[:, 0]) < 1e-6
+    assert np.array_equal(j[mid], np.where(mid)[0]) and (j[~mid] != np.where(~mid)[0]).all()
+    assert np.allclose(lc.mirror_landmarks(lc.mirror_landmarks(C, j), j), C)
+
+    rng = np.random.default_rng(4)
+    T = C.copy()
+    points = np.arange(468)
+    half = rng.normal(0, 1e-3, (3, 478, 3))
+    basis = np.concatenate([half, lc.mirror_landmarks(half, j)])  # a mirror-closed shape space
+    Y = np.einsum("nr,rkd->nkd", rng.standard_normal((26, 6)), basis)
+    X = 1.6 * Y + rng.normal(0, 1e-4, Y.shape)  # the detector exaggerates, with a little noise
+    P, G = T + X, T + Y
+    pairs = [lc.deviations(p, g, T[points], points) for p, g in zip(P, G, strict=True)]
+    Xd, Yd = np.stack([a for a, _ in pairs]), np.stack([b for _, b in pairs])
+    mpairs = [lc.deviations(p, g, T[points], points) for p, g in zip(lc.mirror_landmarks(P, j),
+                                                                    lc.mirror_landmarks(G, j), strict=True)]
+    Xm, Ym = np.stack([a for a, _ in mpairs]), np.stack([b for _, b in mpairs])
+    train, test = np.arange(4), np.arange(6, 26)  # four scans: fewer than the space's six dimensions
+    alone = lc.fit_correction(Xd[train], Yd[train], points, T[points], ridge=1e-8)
+    both = lc.fit_correction(np.concatenate([Xd[train], Xm[train]]), np.concatenate([Yd[train], Ym[train]]),
+                             points, T[points], ridge=1e-8)
+
+    def err(m):
+        return np.mean([np.linalg.norm(m.predict(Xd[i]) - Yd[i], axis=1).mean() for i in test])
+
+    assert err(both) < 0.5 * err(alone), (err(both), err(alone))
+    cv = lc.cross_validate(Xd, Yd, points, T[points], [1e-8], mirrored=(Xm, Ym))
+    assert cv[1e-8] < 0.3 * cv["as detected"]
+    with pytest.raises(InputError, match="478, 3"):
+        lc.fit_training_scans(None, P[:, :468], G[:, :468])
+
+
+def test_a_model_gives_back_the_training_scans_it_was_fitted_on(template, tmp_path):
+    """training_scans recovers the detected and true deviations from A and B, and the landmarks that
+    were missing, also after the float32 round trip of the model file; a mirrored model refuses to
+    be refitted from (its scans already hold their mirror images)."""
+    rng = np.random.default_rng(5)
+    T, X, Y = _toy(rng, 30, K=478)
+    points = np.arange(468)
+    T, X, Y = T[points], X[:, points], Y[:, points]
+    X[3, 7] = Y[3, 7] = np.nan  # a landmark not found on two scans
+    X[11, 200] = Y[11, 200] = np.nan
+    m = lc.fit_correction(X, Y, points, T, ridge=1e-4)
+    saved = lc.load_correction(template, lc.save_correction(tmp_path / "m.npz", template, m))
+    for model in (m, saved):
+        P, G = lc.training_scans(model)
+        assert P.shape == G.shape == (30, 478, 3) and np.isnan(P[:, 468:]).all()
+        assert np.array_equal(np.isnan(P[:, points]), np.isnan(X)) and np.array_equal(np.isnan(G[:, points]), np.isnan(Y))
+        assert np.nanmax(np.abs(P[:, points] - T - X)) < 1e-8 and np.nanmax(np.abs(G[:, points] - T - Y)) < 1e-7
+    from sphear_core.cli import main
+
+    mirrored = lc.save_correction(tmp_path / "mirrored.npz", template, lc.LandmarkCorrection(
+        m.points, m.T, m.x_mean, m.y_mean, m.A, m.B, {**m.info, "mirrored": True}))
+    with pytest.raises(SystemExit, match="mirror images already"):
+        main(["landmark-correction", "--from-model", str(mirrored), "--out", str(tmp_path / "x.npz")])
+
+
 def test_deviations_take_out_the_scans_pose_and_scale():
     rng = np.random.default_rng(1)
     T, X, Y = _toy(rng, 1, K=478)

@@ -10,6 +10,10 @@ automatic landmarks and the ground truth of the template's FaceMesh points on it
 a similarity onto the template's points. A kernel ridge regression (linear kernel) maps the
 detected deviation from the template's points, all of them at once, to the true one.
 
+Faces and the detector's views and lights are nearly mirror-symmetric, so each training scan is used
+twice: as it is and mirrored (x -> -x, each FaceMesh point swapped with its partner on the other
+side, :func:`facemesh_mirror`), which doubles what the regression learns from.
+
 Applied to a scan, the landmarks go into the template's frame by the same similarity, are
 replaced by the prediction, go back, and are snapped onto the scan again. A point moved more than
 :data:`MAX_SHIFT_M` keeps its detection (the prediction is trusted only as far as the training
@@ -36,7 +40,8 @@ ASSET = Path(__file__).resolve().parents[1] / "assets" / "registration" / "landm
 COMPONENT = "landmark_correction"
 MAX_SHIFT_M = 0.008  # a prediction moving a landmark farther than this is not used for that landmark
 MIN_FOUND = 0.9  # of the model's points, the fraction a scan's landmarks must have for the correction
-RIDGE = 1e-4  # fit_correction's default ridge (m^2, over all the model's coordinates): the committed model's, which build_correction chose by CV
+MIRROR = np.array([-1.0, 1.0, 1.0])  # x -> -x (any plane would do: the similarity onto the template's points takes out the rest)
+RIDGE = 1e-3  # fit_correction's default ridge (m^2, over all the model's coordinates): the committed model's, which build_correction chose by CV
 
 
 @dataclass(frozen=True)
@@ -87,6 +92,26 @@ class LandmarkCorrection:
                      "shift_mm_max": round(float(shift[use].max() * 1e3), 3) if use.any() else 0.0}
 
 
+def facemesh_mirror(shared=None) -> np.ndarray:
+    """(478,) the FaceMesh point each one becomes in a mirrored face (x -> -x): from MediaPipe's
+    canonical face with iris, which is symmetric, so the map is its own inverse."""
+    from scipy.spatial import cKDTree
+
+    from sphear_core.template.sources import load_mediapipe_canonical
+
+    V, _ = load_mediapipe_canonical(shared)
+    d, j = cKDTree(V).query(V * MIRROR)
+    if len(V) != 478 or d.max() > 1e-6 or not np.array_equal(j[j], np.arange(len(V))):
+        raise InputError("MediaPipe's canonical face is not mirror-symmetric: no FaceMesh mirror map")
+    return j
+
+
+def mirror_landmarks(P: np.ndarray, mirror: np.ndarray) -> np.ndarray:
+    """Landmarks (..., 478, 3) of the mirrored face (any frame): each point's partner (``mirror``,
+    :func:`facemesh_mirror`), with x -> -x."""
+    return np.asarray(P, np.float64)[..., mirror, :] * MIRROR
+
+
 def deviations(P: np.ndarray, G: np.ndarray, T: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """A training scan's detected and true deviations (K, 3) from the template's points ``T`` (K, 3),
     both in the template's frame by the similarity of the detected landmarks ``P`` (478, 3) onto
@@ -118,15 +143,21 @@ def fit_correction(X: np.ndarray, Y: np.ndarray, points: np.ndarray, T: np.ndarr
                               {"ridge": ridge, "n_train": len(X), **(info or {})})
 
 
-def cross_validate(X: np.ndarray, Y: np.ndarray, points, T, ridges, folds: int = 5, seed: int = 0) -> dict:
-    """Mean landmark error (m, in the template's frame) of held-out training scans, per ridge, and as detected."""
+def cross_validate(X: np.ndarray, Y: np.ndarray, points, T, ridges, folds: int = 5, seed: int = 0,
+                   mirrored: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
+    """Mean landmark error (m, in the template's frame) of held-out training scans, per ridge, and as
+    detected. ``mirrored`` (Xm, Ym), the same scans mirrored, join the training folds only, each with
+    its own scan, so a held-out scan's mirror image is never trained on."""
     n = len(X)
     fold = np.random.default_rng(seed).permutation(n) % folds
     out = {"as detected": float(np.nanmean(np.linalg.norm(X - Y, axis=2)))}
     for r in ridges:
         e = []
         for k in range(folds):
-            m = fit_correction(X[fold != k], Y[fold != k], points, T, ridge=r)
+            tr = fold != k
+            Xt, Yt = (X[tr], Y[tr]) if mirrored is None else (np.concatenate([X[tr], mirrored[0][tr]]),
+                                                               np.concatenate([Y[tr], mirrored[1][tr]]))
+            m = fit_correction(Xt, Yt, points, T, ridge=r)
             e += [float(np.nanmean(np.linalg.norm(m.predict(X[i]) - Y[i], axis=1))) for i in np.where(fold == k)[0]]
         out[float(r)] = float(np.mean(e))
     return out
@@ -159,10 +190,11 @@ def training_seed(variant: str, expression: bool, i: int) -> int:
     return 1000 * (1 + TRAIN_VARIANTS.index(variant)) + 100 * int(expression) + TRAIN_FIRST_INDEX + i
 
 
-def build_correction(template, work, *, counts=None, ridges=RIDGES, progress=None) -> LandmarkCorrection:
+def build_correction(template, work, *, counts=None, ridges=RIDGES, mirror: bool = True,
+                     progress=None) -> LandmarkCorrection:
     """Render and detect the training heads (``counts`` per variant and kind, default
-    :data:`TRAIN_COUNTS`; each kept in ``work`` as it is done, so a stopped build resumes), choose
-    the ridge by 5-fold cross-validation and fit the model on all of them."""
+    :data:`TRAIN_COUNTS`; each kept in ``work`` as it is done, so a stopped build resumes), then
+    :func:`fit_training_scans` (with their mirror images unless ``mirror`` is False)."""
     from sphear_core.landmarks.template_facemesh import template_facemesh_landmarks
     from sphear_core.template.sources import load_ict
 
@@ -188,16 +220,58 @@ def build_correction(template, work, *, counts=None, ridges=RIDGES, progress=Non
                 z = np.load(f)
                 P_all.append(z["P"])
                 G_all.append(z["G"])
-    P_all, G_all = np.stack(P_all), np.stack(G_all)
+    info = {"heads": counts, "first_index": TRAIN_FIRST_INDEX, "source": "ICT-FaceKit random identities"}
+    return fit_training_scans(template, np.stack(P_all), np.stack(G_all), ridges=ridges, mirror=mirror, lm=lm,
+                              info=info)
+
+
+def fit_training_scans(template, P_all: np.ndarray, G_all: np.ndarray, *, ridges=RIDGES, mirror: bool = True,
+                       lm=None, info: dict | None = None) -> LandmarkCorrection:
+    """The model from training scans' automatic landmarks ``P_all`` and ground truth ``G_all``
+    (n, 478, 3 each; any frame, NaN where missing): the points (:func:`points_of`), the ridge chosen
+    by 5-fold cross-validation, then the fit on all of them. With ``mirror`` each scan is also used
+    mirrored (:func:`mirror_landmarks`)."""
+    from sphear_core.landmarks.template_facemesh import template_facemesh_landmarks
+
+    P_all, G_all = np.asarray(P_all, np.float64), np.asarray(G_all, np.float64)
+    if P_all.ndim != 3 or P_all.shape != G_all.shape or P_all.shape[1:] != (478, 3):
+        raise InputError(f"training landmarks must be two (n, 478, 3) arrays, got {P_all.shape} and {G_all.shape}")
+    lm = lm if lm is not None else template_facemesh_landmarks(template).reliable(template)
     points = points_of(template, MIN_FOUND, P_all, lm)
     T = lm.points(template.vertices, template.faces)[points]
-    pairs = [deviations(P, G, T, points) for P, G in zip(P_all, G_all, strict=True)]
-    X, Y = np.stack([x for x, _ in pairs]), np.stack([y for _, y in pairs])
-    cv = cross_validate(X, Y, points, T, ridges)
+
+    def pairs(Ps, Gs):
+        d = [deviations(P, G, T, points) for P, G in zip(Ps, Gs, strict=True)]
+        return np.stack([x for x, _ in d]), np.stack([y for _, y in d])
+
+    X, Y = pairs(P_all, G_all)
+    mirror_map = facemesh_mirror() if mirror else None
+    both = pairs(mirror_landmarks(P_all, mirror_map), mirror_landmarks(G_all, mirror_map)) if mirror else None
+    cv = cross_validate(X, Y, points, T, ridges, mirrored=both)
     ridge = min(ridges, key=lambda r: cv[float(r)])
-    info = {"heads": counts, "first_index": TRAIN_FIRST_INDEX, "source": "ICT-FaceKit random identities",
+    info = {**(info or {}), "scans": len(X), "mirrored": bool(mirror),
             "cross_validation_mm": {str(k): round(v * 1e3, 4) for k, v in cv.items()}}
+    if mirror:
+        X, Y = np.concatenate([X, both[0]]), np.concatenate([Y, both[1]])
     return fit_correction(X, Y, points, T, ridge=ridge, info=info)
+
+
+def training_scans(model: LandmarkCorrection) -> tuple[np.ndarray, np.ndarray]:
+    """The training scans a model was fitted on, from the model itself: (P, G) (n, 478, 3), detected
+    and true, in the template's frame, NaN off the model's points and where the scan's landmark was
+    not found. ``A`` holds the centred detected deviations and ``B`` the dual solution, so the true
+    ones are ``(A A^T + ridge I) B``; a missing landmark was fitted as the template's point (a
+    deviation of exactly 0: real ones are at least micrometres), which marks it. A model fitted with
+    mirror images gives them back too. :func:`fit_training_scans` refits from these without rendering."""
+    A, B = np.asarray(model.A, np.float64), np.asarray(model.B, np.float64)
+    K = len(model.points)
+    X = (A + model.x_mean).reshape(len(A), K, 3)
+    Y = ((A @ A.T + model.info["ridge"] * np.eye(len(A))) @ B + model.y_mean).reshape(len(A), K, 3)
+    missing = (np.abs(X) < 1e-8).all(2)
+    P, G = np.full((len(A), 478, 3), np.nan), np.full((len(A), 478, 3), np.nan)
+    P[:, model.points] = np.where(missing[..., None], np.nan, X + model.T)
+    G[:, model.points] = np.where(missing[..., None], np.nan, Y + model.T)
+    return P, G
 
 
 def points_of(template, min_found: float, P_all: np.ndarray, lm=None) -> np.ndarray:
