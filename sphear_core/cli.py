@@ -118,8 +118,15 @@ def cmd_template_landmarks(args) -> int:
 
 
 def cmd_landmark_correction(args) -> int:
-    from sphear_core.landmarks.correction import (ASSET, TRAIN_COUNTS, build_correction, fit_training_scans,
-                                                  load_correction, save_correction, training_scans)
+    from sphear_core.landmarks.correction import (
+        ASSET,
+        TRAIN_COUNTS,
+        build_correction,
+        fit_training_scans,
+        load_correction,
+        save_correction,
+        training_scans,
+    )
     from sphear_core.template.template import load_template
 
     tpl = load_template(args.template)

@@ -263,6 +263,8 @@ def training_scans(model: LandmarkCorrection) -> tuple[np.ndarray, np.ndarray]:
     ones are ``(A A^T + ridge I) B``; a missing landmark was fitted as the template's point (a
     deviation of exactly 0: real ones are at least micrometres), which marks it. A model fitted with
     mirror images gives them back too. :func:`fit_training_scans` refits from these without rendering."""
+    if "ridge" not in model.info:
+        raise InputError("the landmark correction does not say its ridge: its training scans cannot be recovered")
     A, B = np.asarray(model.A, np.float64), np.asarray(model.B, np.float64)
     K = len(model.points)
     X = (A + model.x_mean).reshape(len(A), K, 3)
