@@ -37,25 +37,35 @@ def test_the_regression_learns_a_detectors_systematic_error_and_cross_validation
     assert np.mean(held) < 0.3 * np.mean(raw)
 
 
-def test_the_facemesh_mirror_map_pairs_the_sides_and_mirrored_scans_teach_the_other_side():
-    """facemesh_mirror pairs each FaceMesh point with its partner across the face (the midline's with
-    themselves); on a toy whose shape space holds each shape's mirror image, training on the scans
-    and their mirror images halves what the few scans alone leave of the held-out error."""
+def test_the_facemesh_mirror_map_pairs_the_two_sides_of_the_face(shared_data):
+    """facemesh_mirror pairs each FaceMesh point with its partner across the face, and the midline's
+    points with themselves."""
     from sphear_core.template.sources import load_mediapipe_canonical
 
-    j = lc.facemesh_mirror()
-    C, _ = load_mediapipe_canonical()
+    j = lc.facemesh_mirror(shared_data)
+    C, _ = load_mediapipe_canonical(shared_data)
     assert j.shape == (478,) and np.array_equal(j[j], np.arange(478))
     assert np.allclose(C[j] * [-1, 1, 1], C, atol=1e-9)
     mid = np.abs(C[:, 0]) < 1e-6
     assert np.array_equal(j[mid], np.where(mid)[0]) and (j[~mid] != np.where(~mid)[0]).all()
     assert np.allclose(lc.mirror_landmarks(lc.mirror_landmarks(C, j), j), C)
 
+
+def test_mirrored_scans_teach_the_regression_the_other_side():
+    """On a toy face (478 points, symmetric, with its own pairing) whose shape space holds each
+    shape's mirror image, training on the scans and their mirror images halves what the few scans
+    alone leave of the held-out error."""
     rng = np.random.default_rng(4)
+    half = rng.normal(0, 0.03, (235, 3))
+    half[:, 0] = np.abs(half[:, 0]) + 0.005
+    mid = rng.normal(0, 0.03, (8, 3))
+    mid[:, 0] = 0.0
+    C = np.concatenate([half, half * [-1, 1, 1], mid])
+    j = np.concatenate([np.arange(235, 470), np.arange(235), np.arange(470, 478)])
     T = C.copy()
     points = np.arange(468)
-    half = rng.normal(0, 1e-3, (3, 478, 3))
-    basis = np.concatenate([half, lc.mirror_landmarks(half, j)])  # a mirror-closed shape space
+    shapes = rng.normal(0, 1e-3, (3, 478, 3))
+    basis = np.concatenate([shapes, lc.mirror_landmarks(shapes, j)])  # a mirror-closed shape space
     Y = np.einsum("nr,rkd->nkd", rng.standard_normal((26, 6)), basis)
     X = 1.6 * Y + rng.normal(0, 1e-4, Y.shape)  # the detector exaggerates, with a little noise
     P, G = T + X, T + Y
