@@ -138,11 +138,9 @@ def cmd_landmark_correction(args) -> int:
         info = {k: old.info[k] for k in ("heads", "first_index", "source") if k in old.info}
         model = fit_training_scans(tpl, P, G, mirror=not args.no_mirror,
                                    info={**info, "refitted_from": Path(args.from_model).name})
-    elif args.work:
+    else:  # argparse requires one of --work and --from-model, never both
         model = build_correction(tpl, args.work, counts={v: getattr(args, v) for v in TRAIN_COUNTS},
                                  mirror=not args.no_mirror, progress=print)
-    else:
-        raise SystemExit("landmark-correction needs --work DIR (render the training heads) or --from-model FILE")
     out = save_correction(args.out or ASSET, tpl, model)
     cv = model.info["cross_validation_mm"]
     mirrored = " and their mirror images" if model.info["mirrored"] else ""
@@ -271,8 +269,9 @@ def build_parser() -> argparse.ArgumentParser:
     for variant, n in TRAIN_COUNTS.items():
         p.add_argument(f"--{variant}", type=int, default=n, help=f"{variant} heads per kind (neutral, expression); "
                        f"default {n}")
-    p.add_argument("--work", default=None, help="folder for the training heads' landmarks (resumable)")
-    p.add_argument("--from-model", default=None, help="refit from the training scans a model file holds "
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--work", default=None, help="folder for the training heads' landmarks (resumable)")
+    src.add_argument("--from-model", default=None, help="refit from the training scans a model file holds "
                    "(landmark_correction.training_scans) instead of rendering them")
     p.add_argument("--no-mirror", action="store_true",
                    help="train on the heads as they are only, not also on their mirror images")

@@ -112,6 +112,11 @@ def test_a_model_gives_back_the_training_scans_it_was_fitted_on(template, tmp_pa
         m.points, m.T, m.x_mean, m.y_mean, m.A, m.B, {**m.info, "mirrored": True}))
     with pytest.raises(SystemExit, match="mirror images already"):
         main(["landmark-correction", "--from-model", str(mirrored), "--out", str(tmp_path / "x.npz")])
+    for both in ([], ["--work", str(tmp_path / "w"), "--from-model", str(mirrored)]):  # one source, not none or two
+        with pytest.raises(SystemExit) as e:
+            main(["landmark-correction", *both, "--out", str(tmp_path / "x.npz")])
+        assert e.value.code == 2
+    assert not (tmp_path / "x.npz").exists() and not (tmp_path / "w").exists()
 
 
 def test_deviations_take_out_the_scans_pose_and_scale():

@@ -649,7 +649,8 @@ def test_nricp_robust_landmarks_let_one_that_is_far_off_go(template):
     # the rows: each landmark's weight times its Cauchy weight at its distance
     vid, pts = template.faces[face[nose]], P[nose]
     unit = _landmark_rows((vid, bary[nose], pts), 1.0, ns)
-    rows, targets = _robust_rows(rest, unit, np.full(len(nose), np.sqrt(30.0)), np.full(len(nose), 1e-3))
+    rows, targets = _robust_rows(rest, _landmark_rows((vid, bary[nose], pts), 30.0, ns),
+                                 np.full(len(nose), np.sqrt(30.0)), np.full(len(nose), 1e-3))
     r = np.linalg.norm(unit[0] @ rest - unit[1], axis=1)
     assert r[0] > 7e-3 and np.allclose(targets, np.sqrt(30.0 / (1 + (r / 1e-3) ** 2))[:, None] * pts)
     assert np.allclose(rows.toarray(), np.sqrt(30.0 / (1 + (r / 1e-3) ** 2))[:, None] * unit[0].toarray())

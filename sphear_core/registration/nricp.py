@@ -134,12 +134,10 @@ def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: 
     marks = _landmark_rows(landmarks, landmark_weight, n)
     robust = None
     if marks is not None and landmark_scale is not None:
-        unit = _landmark_rows(landmarks, 1.0, n)  # the rows unweighted, for the residuals
-        k = len(unit[1])
+        k = len(marks[1])
         scale = check_scales(np.broadcast_to(landmark_scale, (k,)) if np.ndim(landmark_scale) == 0 else landmark_scale,
                              k, "landmark_scale")
-        w = np.broadcast_to(np.asarray(landmark_weight, np.float64), (k,))
-        robust = (unit, np.sqrt(w), scale)
+        robust = (marks, np.sqrt(np.broadcast_to(np.asarray(landmark_weight, np.float64), (k,))), scale)
     reuse: dict = {}  # the point-to-plane rounds' preconditioner
     for it in range(iterations):
         lam = stiffness[0] * (stiffness[1] / stiffness[0]) ** (it / max(iterations - 1, 1))
@@ -201,15 +199,16 @@ def _landmark_rows(landmarks, weight, n: int):
     return rows, w * pts.astype(np.float64)
 
 
-def _robust_rows(x: np.ndarray, unit, root_weight: np.ndarray, scale: np.ndarray):
-    """The landmark term's rows and targets for the skin ``x``: the unweighted ones ``unit`` (as
-    :func:`_landmark_rows` gives them with weight 1) scaled by the root of each landmark's weight
-    times its Cauchy weight ``1 / (1 + (r / scale)^2)`` at its distance ``r`` (``scale`` inf: 1)."""
+def _robust_rows(x: np.ndarray, marks, root_weight: np.ndarray, scale: np.ndarray):
+    """The landmark term's rows and targets for the skin ``x``: the weighted ones ``marks`` (as
+    :func:`_landmark_rows` gives them, each scaled by ``root_weight``, the root of its weight) scaled
+    again by the root of each landmark's Cauchy weight ``1 / (1 + (r / scale)^2)`` at its distance
+    ``r`` (``scale`` inf: 1; a landmark of weight 0 stays 0)."""
     from scipy.sparse import diags
 
-    r = np.linalg.norm(unit[0] @ x - unit[1], axis=1)
-    f = root_weight / np.sqrt(1.0 + (r / scale) ** 2)
-    return (diags(f) @ unit[0]).tocsr(), f[:, None] * unit[1]
+    r = np.linalg.norm(marks[0] @ x - marks[1], axis=1) / np.where(root_weight > 0, root_weight, 1.0)
+    f = 1.0 / np.sqrt(1.0 + (r / scale) ** 2)
+    return (diags(f) @ marks[0]).tocsr(), f[:, None] * marks[1]
 
 
 def _fourth_vertices(x: np.ndarray, faces: np.ndarray) -> np.ndarray:
