@@ -38,6 +38,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from sphear_core.cli import _group_weight  # noqa: E402
 from sphear_core.landmarks.multiview import LANDMARK_LIGHTS  # noqa: E402
 from sphear_core.ops.proximity import ExactSurfaceProjector as SurfaceProjector  # noqa: E402
 from sphear_core.registration import baselines  # noqa: E402
@@ -160,6 +161,13 @@ def run_target(template, ict, idx, variant, expression, args, cache: Path) -> di
     if done is not None and done["landmarks"].get("dropped_groups", []) != list(args.drop_landmarks):
         raise SystemExit(f"{out}: cached with landmark groups {done['landmarks'].get('dropped_groups', [])} left "
                          f"out, not {list(args.drop_landmarks)}; use another --out")
+    made = (done or {}).get("methods", {}).get("sr_refine", {}).get("refine_landmarks") or {}
+    if "sr_refine" in args.methods and "groups" in made:
+        asked = _icp_groups(args)
+        if any(not _same_numbers(made[k], asked[k]) for k in asked):
+            raise SystemExit(f"{out}: its SR + ICP refine was made with the ICP landmark groups {made['groups']}, "
+                             f"robust {made['robust_m']} (m), not {asked['groups']}, robust {asked['robust_m']}; "
+                             "use another --out (a copy of this one without its sr_refine results recomputes them)")
     # a finished target without a derived method gets it from its saved SR result (targets from
     # before the SR vertices were saved have none and keep their methods)
     add = [m for m in DERIVED if done is not None and m in args.methods and m not in done["methods"]
@@ -198,13 +206,17 @@ def run_target(template, ict, idx, variant, expression, args, cache: Path) -> di
                 marks = _icp_landmarks(template, args, P)
             for m in add:
                 done["methods"][m] = _derived(m, template, R, tgt, done["methods"]["sr"], marks,
-                                              args.refine_landmark_weight)
+                                              args.refine_landmark_weight, _icp_groups(args))
                 print(f"  {name} {m:10s} corr(face) {done['methods'][m]['corr_face_mean']:.3f} mm", flush=True)
             _write_json(out, done)
             return done
         return _run_target(template, ict, idx, variant, expression, args, name, out, done)
     finally:
         lock.unlink(missing_ok=True)
+
+
+def _same_numbers(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(np.isclose(a[k], b[k]) for k in a)
 
 
 def _seed(idx: int, variant: str, expression: bool) -> int:
@@ -260,10 +272,11 @@ def refine_sr(template, R_sr, tgt, *, cover: bool = True, cover_points: int | No
 
 
 def _derived(method: str, template, R_sr, tgt, sr_metrics: dict, landmarks=None,
-             landmark_weight: float | None = None) -> dict:
+             landmark_weight: float | None = None, groups: dict | None = None) -> dict:
     """Metrics of the SR result projected onto the scan, as register(project="scan") does it
     (sr_proj), or refined by non-rigid ICP (:func:`refine_sr`, with the landmark pairs ``landmarks``
-    at ``landmark_weight``) and then projected, as register() does it by default (sr_refine)."""
+    at ``landmark_weight``, made from the landmark ``groups`` (:func:`_icp_groups`), which are recorded
+    with the result) and then projected, as register() does it by default (sr_refine)."""
     from sphear_core.registration.pipeline import project_registration
 
     t0 = time.time()
@@ -279,6 +292,8 @@ def _derived(method: str, template, R_sr, tgt, sr_metrics: dict, landmarks=None,
     m["projection"] = rep.to_dict()
     if method == "sr_refine":  # what its ICP's landmark term was (a cached result keeps the one it was made with)
         m["refine_landmarks"] = None if landmarks is None else {"pairs": len(landmarks[0]), "weight": weight}
+        if landmarks is not None and groups is not None:
+            m["refine_landmarks"].update(groups)
     return m
 
 
@@ -329,12 +344,24 @@ def _scan_landmarks(template, tgt, args, seed: int):
 
 def _icp_landmarks(template, args, P):
     """The ICP's landmark pairs as register() makes them (pipeline.refine_landmark_pairs, the template
-    side that of the other methods), or None when ``--refine-landmark-weight 0`` leaves the term out."""
+    side that of the other methods, the groups and robust scales of ``--refine-landmark-groups`` and
+    ``--refine-landmark-robust``), or None when ``--refine-landmark-weight 0`` leaves the term out."""
     from sphear_core.registration.pipeline import refine_landmark_pairs
 
     if args.refine_landmark_weight <= 0:
         return None
-    return refine_landmark_pairs(template, P, _template_landmarks(template, args))
+    g = _icp_groups(args)
+    return refine_landmark_pairs(template, P, _template_landmarks(template, args), groups=g["groups"],
+                                 robust=g["robust_m"])
+
+
+def _icp_groups(args) -> dict:
+    """The ICP's landmark ``groups`` {name: relative weight} and robust scales ``robust_m`` {name: m} the
+    command line asks for."""
+    groups = dict(REFINE_LANDMARK_GROUPS) if args.refine_landmark_groups is None else dict(args.refine_landmark_groups)
+    robust = (dict(REFINE_LANDMARK_ROBUST) if args.refine_landmark_robust is None
+              else {g: mm * 1e-3 for g, mm in args.refine_landmark_robust})
+    return {"groups": groups, "robust_m": robust}
 
 
 def _run_target(template, ict, idx, variant, expression, args, name: str, out: Path, done: dict | None = None) -> dict:
@@ -392,7 +419,7 @@ def _run_target(template, ict, idx, variant, expression, args, name: str, out: P
             for d in DERIVED:
                 if d in args.methods:
                     result["methods"][d] = _derived(d, template, R, tgt, m, _icp_landmarks(template, args, P),
-                                                    args.refine_landmark_weight)
+                                                    args.refine_landmark_weight, _icp_groups(args))
     _write_json(out, result)
     return result
 
@@ -462,6 +489,12 @@ def main(argv=None) -> int:
     ap.add_argument("--refine-landmark-weight", type=float, default=REFINE_LANDMARK_WEIGHT,
                     help="the ICP's landmark term (sr_refine; default register()'s, "
                          f"{REFINE_LANDMARK_WEIGHT}; 0 leaves it out)")
+    ap.add_argument("--refine-landmark-groups", nargs="+", type=_group_weight, default=None, metavar="GROUP:WEIGHT",
+                    help="the ICP's landmark groups and their weights relative to --refine-landmark-weight (default "
+                         "register()'s, " + " ".join(f"{g}:{w:g}" for g, w in REFINE_LANDMARK_GROUPS.items()) + ")")
+    ap.add_argument("--refine-landmark-robust", nargs="*", type=_group_weight, default=None, metavar="GROUP:MM",
+                    help="the groups whose ICP landmarks are down-weighted the farther they stay off, and the distance "
+                         "in mm that halves their weight (default register()'s; given with no groups: none)")
     ap.add_argument("--no-prior", action="store_true", help="train from scratch (the paper's setting)")
     ap.add_argument("--adaptive", type=float, default=None,
                     help=f"SR error-driven sampling fraction (default: register()'s, {ADAPTIVE_SAMPLING}; 0 = paper)")
@@ -612,8 +645,7 @@ def main(argv=None) -> int:
             ", ".join(f"{k} {v:.2f}" for k, v in groups.items())))
     meta = {"steps": args.steps, "refine": args.refine, "landmarks": args.landmarks,
             "template_landmarks": args.template_landmarks, "w_def": args.w_def,
-            "refine_landmarks": {"groups": dict(REFINE_LANDMARK_GROUPS), "robust_m": dict(REFINE_LANDMARK_ROBUST),
-                                 "weight": args.refine_landmark_weight},
+            "refine_landmarks": {**_icp_groups(args), "weight": args.refine_landmark_weight},
             "template_landmark_max_offset_mm": None if args.all_template_landmarks else 10.0,
             "refine_steps": args.refine_steps, "prior": not args.no_prior,
             "dropped_landmark_groups": args.drop_landmarks, "first_target": args.start,

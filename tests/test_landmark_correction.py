@@ -271,3 +271,27 @@ def test_register_corrects_auto_landmarks_by_default_and_says_so(template, monke
     from sphear_core.cli import build_parser
 
     assert not build_parser().parse_args(["register", "--scan", "s", "--out", "o"]).no_landmark_correction
+
+
+def test_benchmark_refuses_a_cache_whose_icp_had_other_landmark_groups(tmp_path):
+    """The benchmark's --refine-landmark-groups / --refine-landmark-robust reach the ICP's landmark
+    pairs (robust scales given in mm, kept in m), are recorded with each SR + ICP refine result, and
+    a cached target made with other ones is refused instead of mixed into the table."""
+    import argparse
+    import json
+
+    bench = _benchmark()
+    args = argparse.Namespace(drop_landmarks=[], methods=["sr", "sr_refine"], collect_only=True,
+                              refine_landmark_groups=None, refine_landmark_robust=None)
+    made = bench._icp_groups(args)
+    assert made == {"groups": dict(bench.REFINE_LANDMARK_GROUPS), "robust_m": dict(bench.REFINE_LANDMARK_ROBUST)}
+    cached = {"landmarks": {}, "methods": {"sr_refine": {"refine_landmarks": {"pairs": 69, "weight": 10.0, **made}}}}
+    (tmp_path / "clean_neutral_00.json").write_text(json.dumps(cached))
+    assert bench.run_target(None, None, 0, "clean", False, args, tmp_path) == cached  # the same groups: kept
+    args.refine_landmark_groups = [("lips", 1.0), ("face_oval", 0.05), ("others", 1.0)]
+    args.refine_landmark_robust = [("face_oval", 1.0), ("others", 1.0)]
+    assert bench._icp_groups(args)["robust_m"] == {"face_oval": 1e-3, "others": 1e-3}
+    with pytest.raises(SystemExit, match="ICP landmark groups"):
+        bench.run_target(None, None, 0, "clean", False, args, tmp_path)
+    args.methods = ["sr", "nricp"]  # a table without SR + ICP refine mixes nothing
+    assert bench.run_target(None, None, 0, "clean", False, args, tmp_path) == cached
