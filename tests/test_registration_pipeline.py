@@ -542,6 +542,7 @@ def test_nricp_landmark_term_places_the_lips_where_the_closest_points_cannot(tem
     from sphear_core.registration.pipeline import (
         N_FACE_MESH_POINTS,
         REFINE_LANDMARK_GROUPS,
+        REFINE_LANDMARK_ROBUST,
         refine_landmark_pairs,
         refine_nricp,
     )
@@ -559,11 +560,14 @@ def test_nricp_landmark_term_places_the_lips_where_the_closest_points_cannot(tem
     full[:ns] = moved
     marks = refine_landmark_pairs(template, template.landmark_points(full, "478"))
     groups = template.landmark_groups
-    assert len(marks) == 5 and len(marks[0]) == len({*groups["lips"], *groups["face_oval"]})  # register()'s groups
-    assert (marks[3] == 1.0).sum() == len(groups["lips"])
+    assert len(marks) == 5 and len(marks[0]) == N_FACE_MESH_POINTS  # register()'s groups: the whole face mesh
+    lip_pairs = np.zeros(N_FACE_MESH_POINTS, bool)  # the pairs are the landmarks in order, every one found here
+    lip_pairs[groups["lips"]] = True
     oval = marks[3] == REFINE_LANDMARK_GROUPS["face_oval"]
-    assert oval.sum() == len(groups["face_oval"])
-    assert np.isinf(marks[4]).all()  # by default none is down-weighted (REFINE_LANDMARK_ROBUST)
+    assert oval.sum() == len(groups["face_oval"]) and (marks[3] == 1.0).sum() == N_FACE_MESH_POINTS - oval.sum()
+    # by default the lips pull at full weight, the others less the farther they stay off (REFINE_LANDMARK_ROBUST)
+    assert np.isinf(marks[4][lip_pairs]).all() and np.isfinite(marks[4][~lip_pairs]).all()
+    assert np.isclose(marks[4][oval], REFINE_LANDMARK_ROBUST["face_oval"]).all()
     # "others": every face-mesh point no other group given holds; robust scales per group
     pairs = refine_landmark_pairs(template, template.landmark_points(full, "478"), groups={"lips": 1.0, "others": 0.5},
                                   robust={"others": 2e-3})
@@ -615,7 +619,7 @@ def test_nricp_landmark_term_places_the_lips_where_the_closest_points_cannot(tem
 
 
 def test_nricp_robust_landmarks_let_one_that_is_far_off_go(template):
-    """With a robust scale (register(refine_landmark_robust=); none by default) a landmark the scan and
+    """With a robust scale (register(refine_landmark_robust=); by default on all but the lips) a landmark the scan and
     the prior keep far from its point is down-weighted round by round, by the Cauchy weight
     1 / (1 + (r / s)^2): on the template's own surface, one
     nose landmark put 8 mm to the side drags the skin there after it at full weight, and hardly
@@ -763,9 +767,10 @@ def test_register_trains_with_its_documented_defaults_and_takes_overrides(templa
     kw.update(refine_iterations=1)
     rec = register(V, F, steps=12, **kw).metrics["refine_landmarks"]
     groups = template.landmark_groups
-    assert rec == {"groups": {"lips": 1.0, "face_oval": REFINE_LANDMARK_GROUPS["face_oval"]},
-                   "robust_m": {}, "weight": REFINE_LANDMARK_WEIGHT, "pairs": len({*groups["lips"], *groups["face_oval"]})}
-    assert REFINE_LANDMARK_ROBUST == {}
+    assert rec == {"groups": REFINE_LANDMARK_GROUPS, "robust_m": REFINE_LANDMARK_ROBUST,
+                   "weight": REFINE_LANDMARK_WEIGHT, "pairs": rec["pairs"]}
+    assert set(REFINE_LANDMARK_ROBUST) == {"face_oval", "others"} and "lips" not in REFINE_LANDMARK_ROBUST
+    assert len({*groups["lips"], *groups["face_oval"]}) < rec["pairs"] <= 468  # the whole face mesh, where found
 
 
 def test_register_cli_paper_mode_and_training_overrides(tmp_path, template):

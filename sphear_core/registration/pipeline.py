@@ -64,13 +64,16 @@ REFINE_PRIOR = "deformation"
 # (docs/registration.md, item 8, *Its landmarks*). Other groups, or "others" (OTHER_LANDMARKS: every face-mesh
 # point no other named group holds), can be given (register(refine_landmark_groups=)), and any group down-weighted
 # each round by 1 / (1 + (r / s)^2) at its distance r from its scan landmark (REFINE_LANDMARK_ROBUST {group: s in
-# m}; register(refine_landmark_robust=)). Stop 27 tried every face-mesh point at the lips' weight, it and the oval
-# down-weighted at s = 1 mm: on the six heads above 1.416 / 1.644 -> 1.167 / 1.537 mm, but on the 10 clean ICT
-# benchmark targets, held out, neutral 1.355 -> 1.416 and expressions 1.667 -> 1.671 mm, lower on 4 of 10, so
-# the default stays without it (docs/registration.md, *Every face-mesh point, down-weighted*).
-REFINE_LANDMARK_GROUPS = {"lips": 1.0, "face_oval": 0.05}
+# m}; register(refine_landmark_robust=)). Since stop 29 every other face-mesh point ("others") pulls at the lips'
+# weight, it and the oval down-weighted at s = 1 mm, so a landmark the scan's shape and the prior keep away from
+# where FaceMesh put it stops pulling (stop 27's candidate; docs/registration.md, *Every face-mesh point,
+# down-weighted*). On the six heads above, with stop 28's landmarks, 1.409 / 1.638 -> 1.251 / 1.567 mm; held out,
+# from the same SR results and landmarks: 10 clean ICT targets 1.371 / 1.664 -> 1.309 / 1.608 mm (lower on 6),
+# 20 with noise or holes 1.604 -> 1.550 (lower on 13; noise alone 1.468 -> 1.501, on 5 of 10), 5 clean neutral
+# MakeHuman ones 4.875 -> 4.769 (lower on 4): lower on 23 of the 35.
+REFINE_LANDMARK_GROUPS = {"lips": 1.0, "face_oval": 0.05, "others": 1.0}
 REFINE_LANDMARK_WEIGHT = 10.0
-REFINE_LANDMARK_ROBUST: dict[str, float] = {}
+REFINE_LANDMARK_ROBUST: dict[str, float] = {"face_oval": 1e-3, "others": 1e-3}
 OTHER_LANDMARKS = "others"  # in REFINE_LANDMARK_GROUPS: every face-mesh point no other group there holds
 N_FACE_MESH_POINTS = 468  # FaceMesh's face-mesh points (0-467); 468-477 are the irises
 COVER_POINTS = 65536  # scan points at most that the ICP's coverage term looks at (refine_nricp)
@@ -679,13 +682,13 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
     mm. ``refine_iterations=0, project="none"`` gives the paper's ``R = g(f(V_t, c_t), c_s)``
     unchanged. ``refine_prior`` (default :data:`REFINE_PRIOR`): the ICP's smoothness prior,
     "deformation" or "laplacian" (:func:`.nricp.nricp_deform`). ``refine_landmark_weight`` (default
-    :data:`REFINE_LANDMARK_WEIGHT`; 0 leaves the term out): the ICP also pulls the template's lips
-    landmarks and, a twentieth as hard, its face oval's (:data:`REFINE_LANDMARK_GROUPS`, paired as in
-    L_lmks) to the scan's. ``refine_landmark_groups`` ({group: weight relative to
-    ``refine_landmark_weight``}, "others" for the rest of the face mesh; default
-    :data:`REFINE_LANDMARK_GROUPS`) and ``refine_landmark_robust`` ({group: scale in m}: its landmarks
-    pull less round by round the farther they stay off; default :data:`REFINE_LANDMARK_ROBUST`, none)
-    change them (:func:`refine_landmark_pairs`).
+    :data:`REFINE_LANDMARK_WEIGHT`; 0 leaves the term out): the ICP also pulls the template's
+    face-mesh landmarks to the scan's (paired as in L_lmks), the face oval's a twentieth as hard, and
+    all but the lips' less the farther they stay off (:data:`REFINE_LANDMARK_GROUPS`,
+    :data:`REFINE_LANDMARK_ROBUST`). ``refine_landmark_groups`` ({group: weight relative to
+    ``refine_landmark_weight``}, "others" for the rest of the face mesh) and
+    ``refine_landmark_robust`` ({group: scale in m}: its landmarks pull less round by round the
+    farther they stay off; {} for none) change them (:func:`refine_landmark_pairs`).
     ``progress_callback(step, steps, losses)`` follows the training; ``stage_callback(text)`` is
     told each stage as it starts ("checking the scan", "landmarks: ...", "training", "non-rigid
     ICP", "projection onto the scan", "metrics"), and ``metrics["stage_seconds"]`` records them.
