@@ -288,9 +288,13 @@ def test_benchmark_refuses_a_cache_whose_icp_had_other_landmark_groups(tmp_path)
     cached = {"landmarks": {}, "methods": {"sr_refine": {"refine_landmarks": {"pairs": 69, "weight": 10.0, **made}}}}
     (tmp_path / "clean_neutral_00.json").write_text(json.dumps(cached))
     assert bench.run_target(None, None, 0, "clean", False, args, tmp_path) == cached  # the same groups: kept
-    args.refine_landmark_groups = [("lips", 1.0), ("face_oval", 0.05), ("others", 1.0)]
-    args.refine_landmark_robust = [("face_oval", 1.0), ("others", 1.0)]
-    assert bench._icp_groups(args)["robust_m"] == {"face_oval": 1e-3, "others": 1e-3}
+    args.refine_landmark_groups = [("lips", 1.0), ("nose", 0.5)]
+    args.refine_landmark_robust = [("nose", 2.0)]
+    assert bench._icp_groups(args) == {"groups": {"lips": 1.0, "nose": 0.5}, "robust_m": {"nose": 2e-3}}
+    with pytest.raises(SystemExit, match="ICP landmark groups"):
+        bench.run_target(None, None, 0, "clean", False, args, tmp_path)
+    args.refine_landmark_groups, args.refine_landmark_robust = None, []  # the default groups, none down-weighted
+    assert bench.REFINE_LANDMARK_ROBUST and bench._icp_groups(args)["robust_m"] == {}
     with pytest.raises(SystemExit, match="ICP landmark groups"):
         bench.run_target(None, None, 0, "clean", False, args, tmp_path)
     args.methods = ["sr", "nricp"]  # a table without SR + ICP refine mixes nothing
