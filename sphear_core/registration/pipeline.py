@@ -69,8 +69,8 @@ REFINE_PRIOR = "deformation"
 # where FaceMesh put it stops pulling (stop 27's candidate; docs/registration.md, *Every face-mesh point,
 # down-weighted*). On the six heads above, with stop 28's landmarks, 1.409 / 1.638 -> 1.251 / 1.567 mm; held out,
 # from the same SR results and landmarks: 10 clean ICT targets 1.371 / 1.664 -> 1.309 / 1.608 mm (lower on 6),
-# 20 with noise or holes 1.604 -> 1.550 (lower on 13; noise alone 1.468 -> 1.501, on 5 of 10), 5 clean neutral
-# MakeHuman ones 4.875 -> 4.769 (lower on 4): lower on 23 of the 35.
+# 20 with noise or holes 1.604 -> 1.550 (lower on 13; noise alone 1.468 -> 1.501, on 5 of 10), 15 neutral
+# MakeHuman ones (clean, noise, holes) 4.726 -> 4.554 (lower on 12): lower on 31 of the 45.
 REFINE_LANDMARK_GROUPS = {"lips": 1.0, "face_oval": 0.05, "others": 1.0}
 REFINE_LANDMARK_WEIGHT = 10.0
 REFINE_LANDMARK_ROBUST: dict[str, float] = {"face_oval": 1e-3, "others": 1e-3}
