@@ -38,7 +38,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from sphear_core.cli import _group_weight  # noqa: E402
+from sphear_core.cli import add_refine_landmark_arguments, refine_landmark_options  # noqa: E402
 from sphear_core.landmarks.multiview import LANDMARK_LIGHTS  # noqa: E402
 from sphear_core.ops.proximity import ExactSurfaceProjector as SurfaceProjector  # noqa: E402
 from sphear_core.registration import baselines  # noqa: E402
@@ -358,10 +358,10 @@ def _icp_landmarks(template, args, P):
 def _icp_groups(args) -> dict:
     """The ICP's landmark ``groups`` {name: relative weight} and robust scales ``robust_m`` {name: m} the
     command line asks for."""
-    groups = dict(REFINE_LANDMARK_GROUPS) if args.refine_landmark_groups is None else dict(args.refine_landmark_groups)
-    robust = (dict(REFINE_LANDMARK_ROBUST) if args.refine_landmark_robust is None
-              else {g: mm * 1e-3 for g, mm in args.refine_landmark_robust})
-    return {"groups": groups, "robust_m": robust}
+    given = refine_landmark_options(args)  # None where not given: register()'s defaults
+    groups, robust = given["refine_landmark_groups"], given["refine_landmark_robust"]
+    return {"groups": dict(REFINE_LANDMARK_GROUPS if groups is None else groups),
+            "robust_m": dict(REFINE_LANDMARK_ROBUST if robust is None else robust)}
 
 
 def _run_target(template, ict, idx, variant, expression, args, name: str, out: Path, done: dict | None = None) -> dict:
@@ -489,12 +489,7 @@ def main(argv=None) -> int:
     ap.add_argument("--refine-landmark-weight", type=float, default=REFINE_LANDMARK_WEIGHT,
                     help="the ICP's landmark term (sr_refine; default register()'s, "
                          f"{REFINE_LANDMARK_WEIGHT}; 0 leaves it out)")
-    ap.add_argument("--refine-landmark-groups", nargs="+", type=_group_weight, default=None, metavar="GROUP:WEIGHT",
-                    help="the ICP's landmark groups and their weights relative to --refine-landmark-weight (default "
-                         "register()'s, " + " ".join(f"{g}:{w:g}" for g, w in REFINE_LANDMARK_GROUPS.items()) + ")")
-    ap.add_argument("--refine-landmark-robust", nargs="*", type=_group_weight, default=None, metavar="GROUP:MM",
-                    help="the groups whose ICP landmarks are down-weighted the farther they stay off, and the distance "
-                         "in mm that halves their weight (default register()'s; given with no groups: none)")
+    add_refine_landmark_arguments(ap)  # register()'s defaults
     ap.add_argument("--no-prior", action="store_true", help="train from scratch (the paper's setting)")
     ap.add_argument("--adaptive", type=float, default=None,
                     help=f"SR error-driven sampling fraction (default: register()'s, {ADAPTIVE_SAMPLING}; 0 = paper)")

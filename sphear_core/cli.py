@@ -163,9 +163,7 @@ def cmd_register(args) -> int:
               units=args.units,
               refine_iterations=args.refine_iterations, refine_prior=args.refine_prior,
               refine_landmark_weight=args.refine_landmark_weight, use_colors=args.colors,
-              refine_landmark_groups=None if args.refine_landmark_groups is None else dict(args.refine_landmark_groups),
-              refine_landmark_robust=None if args.refine_landmark_robust is None
-              else {g: mm * 1e-3 for g, mm in args.refine_landmark_robust},
+              **refine_landmark_options(args),
               landmark_correction=not args.no_landmark_correction)
     if args.adaptive is not None:
         kw["adaptive_sampling"] = args.adaptive
@@ -213,6 +211,32 @@ def _group_weight(text: str) -> tuple[str, float]:
     return name, number
 
 
+def add_refine_landmark_arguments(p: argparse.ArgumentParser) -> None:
+    """``--refine-landmark-groups`` and ``--refine-landmark-robust``, the ICP's landmark groups and robust
+    scales, as ``sphear register`` and ``benchmarks/registration.py`` take them (read by
+    :func:`refine_landmark_options`)."""
+    from sphear_core.registration.pipeline import REFINE_LANDMARK_GROUPS, REFINE_LANDMARK_ROBUST
+
+    p.add_argument("--refine-landmark-groups", nargs="+", type=_group_weight, default=None, metavar="GROUP:WEIGHT",
+                   help="the ICP's landmark groups and their weights relative to --refine-landmark-weight (default "
+                        + " ".join(f"{g}:{w:g}" for g, w in REFINE_LANDMARK_GROUPS.items()) + "; others: the rest of "
+                        "the face mesh)")
+    p.add_argument("--refine-landmark-robust", nargs="*", type=_group_weight, default=None, metavar="GROUP:MM",
+                   help="the groups whose ICP landmarks are down-weighted the farther they stay off, and the distance "
+                        "in mm at which that halves their weight (default: "
+                        + (" ".join(f"{g}:{s * 1e3:g}" for g, s in REFINE_LANDMARK_ROBUST.items()) or "none")
+                        + "; given with no groups: none)")
+
+
+def refine_landmark_options(args) -> dict:
+    """register()'s ``refine_landmark_groups`` ({group: weight}) and ``refine_landmark_robust``
+    ({group: scale in m}, from the command line's mm) from :func:`add_refine_landmark_arguments`'
+    options; None where not given (register()'s defaults)."""
+    groups, robust = args.refine_landmark_groups, args.refine_landmark_robust
+    return {"refine_landmark_groups": None if groups is None else dict(groups),
+            "refine_landmark_robust": None if robust is None else {g: mm * 1e-3 for g, mm in robust}}
+
+
 def _forward(fn_name: str):
     """A sub-command whose options live in :mod:`sphear_core.geometry.cli` (it parses the rest of the line)."""
 
@@ -233,7 +257,6 @@ def build_parser() -> argparse.ArgumentParser:
         LR_WARMUP_MAX,
         REFINE_ITERATIONS,
         REFINE_LANDMARK_GROUPS,
-        REFINE_LANDMARK_ROBUST,
         REFINE_LANDMARK_WEIGHT,
         REFINE_PRIOR,
     )
@@ -317,15 +340,7 @@ def build_parser() -> argparse.ArgumentParser:
                         f"{REFINE_LANDMARK_WEIGHT}, times each group's: "
                         + ", ".join(f"{g} {w:g}" for g, w in REFINE_LANDMARK_GROUPS.items())
                         + "; a skin vertex's pull to the scan is 1; 0 leaves the term out)")
-    p.add_argument("--refine-landmark-groups", nargs="+", type=_group_weight, default=None, metavar="GROUP:WEIGHT",
-                   help="the ICP's landmark groups and their weights relative to --refine-landmark-weight (default "
-                        + " ".join(f"{g}:{w:g}" for g, w in REFINE_LANDMARK_GROUPS.items()) + "; others: the rest of "
-                        "the face mesh)")
-    p.add_argument("--refine-landmark-robust", nargs="*", type=_group_weight, default=None, metavar="GROUP:MM",
-                   help="the groups whose ICP landmarks are down-weighted the farther they stay off, and the distance "
-                        "in mm at which that halves their weight (default: "
-                        + (" ".join(f"{g}:{s * 1e3:g}" for g, s in REFINE_LANDMARK_ROBUST.items()) or "none")
-                        + "; given with no groups: none)")
+    add_refine_landmark_arguments(p)
     p.add_argument("--adaptive", type=float, default=None,
                    help=f"fraction of each step's surface samples drawn where the error is (default "
                         f"{ADAPTIVE_SAMPLING}; not in the paper, 0 = its plain area-uniform sampling)")
