@@ -57,13 +57,19 @@ from sphear_core.template.template import load_template  # noqa: E402
 FACE_PARTS = ("face", "lips", "ear_left", "ear_right")
 # ICT-FaceKit targets (exact ground truth), then MakeHuman mixes (ground truth through a map)
 VARIANTS = ("clean", "noise", "holes", "mh_clean", "mh_noise", "mh_holes")  # appended: a variant's seeds are its index
-METHODS = ("sr", "sr_proj", "sr_refine", "procrustes", "nricp", "dt")
+METHODS = ("sr", "sr_proj", "sr_refine", "procrustes", "nricp", "dt", "gt_refine")
 LABELS = {"sr": "SR (ours)", "sr_proj": "SR + projection", "sr_refine": "SR + ICP refine", "procrustes": "Procrustes",
-          "nricp": "NR-ICP (amberg)", "dt": "DT-style (sumner)"}
+          "nricp": "NR-ICP (amberg)", "dt": "DT-style (sumner)", "gt_refine": "ICP from the truth"}
 # sr_proj is the SR result of the same run snapped onto the scan (register(project="scan")); sr_refine
 # is it refined by non-rigid ICP first (register()'s default). Both are derived from a saved
 # SR result, so they cost seconds, not a second registration
-DERIVED = ("sr_proj", "sr_refine")
+# gt_refine (an oracle, asked for by name only) is register()'s ICP started from the ground truth instead of
+# the SR result, with the same landmarks: how far the ICP's own minimum lies from the truth, which a better SR
+# result would not take SR + ICP refine much below (docs/registration.md, *Stop 30*)
+DERIVED = ("sr_proj", "sr_refine", "gt_refine")
+ORACLES = ("gt_refine",)
+ICP_METHODS = ("sr_refine", "gt_refine")  # derived through register()'s ICP, with its landmark groups recorded
+DEFAULT_METHODS = tuple(m for m in METHODS if m not in ORACLES)
 
 
 def _correspondence(template, R, gt_vertices, gt_valid):
@@ -161,13 +167,14 @@ def run_target(template, ict, idx, variant, expression, args, cache: Path) -> di
     if done is not None and done["landmarks"].get("dropped_groups", []) != list(args.drop_landmarks):
         raise SystemExit(f"{out}: cached with landmark groups {done['landmarks'].get('dropped_groups', [])} left "
                          f"out, not {list(args.drop_landmarks)}; use another --out")
-    made = (done or {}).get("methods", {}).get("sr_refine", {}).get("refine_landmarks") or {}
-    if "sr_refine" in args.methods and "groups" in made:
-        asked = _icp_groups(args)
-        if any(not _same_numbers(made[k], asked[k]) for k in asked):
-            raise SystemExit(f"{out}: its SR + ICP refine was made with the ICP landmark groups {made['groups']}, "
-                             f"robust {made['robust_m']} (m), not {asked['groups']}, robust {asked['robust_m']}; "
-                             "use another --out (a copy of this one without its sr_refine results recomputes them)")
+    for icp in ICP_METHODS:
+        made = (done or {}).get("methods", {}).get(icp, {}).get("refine_landmarks") or {}
+        if icp in args.methods and "groups" in made:
+            asked = _icp_groups(args)
+            if any(not _same_numbers(made[k], asked[k]) for k in asked):
+                raise SystemExit(f"{out}: its {LABELS[icp]} was made with the ICP landmark groups {made['groups']}, "
+                                 f"robust {made['robust_m']} (m), not {asked['groups']}, robust {asked['robust_m']}; "
+                                 f"use another --out (a copy of this one without its {icp} results recomputes them)")
     # a finished target without a derived method gets it from its saved SR result (targets from
     # before the SR vertices were saved have none and keep their methods)
     add = [m for m in DERIVED if done is not None and m in args.methods and m not in done["methods"]
@@ -191,7 +198,7 @@ def run_target(template, ict, idx, variant, expression, args, cache: Path) -> di
             tgt = _target(template, ict, idx, variant, expression, name)
             R = np.load(cache / f"{name}_sr.npy").astype(np.float64)
             marks = None
-            if "sr_refine" in add and args.refine_landmark_weight > 0:
+            if set(ICP_METHODS) & set(add) and args.refine_landmark_weight > 0:
                 saved = cache / f"{name}_landmarks.npy"
                 if saved.is_file():
                     P = np.load(saved)
@@ -271,26 +278,38 @@ def refine_sr(template, R_sr, tgt, *, cover: bool = True, cover_points: int | No
     return R
 
 
+def icp_start(method: str, R_sr: np.ndarray, tgt) -> np.ndarray:
+    """Where a derived method's ICP starts: the SR result (sr_refine), or for gt_refine the ground
+    truth of every template vertex that has one and the SR result elsewhere."""
+    R = np.array(R_sr, np.float64)
+    if method == "gt_refine":
+        n = min(len(R), len(tgt.gt_vertices))
+        ok = np.asarray(tgt.gt_valid[:n], bool) & np.isfinite(tgt.gt_vertices[:n]).all(1)
+        R[:n][ok] = np.asarray(tgt.gt_vertices, np.float64)[:n][ok]
+    return R
+
+
 def _derived(method: str, template, R_sr, tgt, sr_metrics: dict, landmarks=None,
              landmark_weight: float | None = None, groups: dict | None = None) -> dict:
     """Metrics of the SR result projected onto the scan, as register(project="scan") does it
     (sr_proj), or refined by non-rigid ICP (:func:`refine_sr`, with the landmark pairs ``landmarks``
     at ``landmark_weight``, made from the landmark ``groups`` (:func:`_icp_groups`), which are recorded
-    with the result) and then projected, as register() does it by default (sr_refine)."""
+    with the result) and then projected, as register() does it by default (sr_refine); gt_refine is
+    the same ICP started from the ground truth (:func:`icp_start`)."""
     from sphear_core.registration.pipeline import project_registration
 
     t0 = time.time()
     R_sr = np.asarray(R_sr, np.float64)
     weight = REFINE_LANDMARK_WEIGHT if landmark_weight is None else landmark_weight
-    if method == "sr_refine":
-        R_sr = refine_sr(template, R_sr, tgt, landmarks=landmarks, landmark_weight=weight)
+    if method in ICP_METHODS:
+        R_sr = refine_sr(template, icp_start(method, R_sr, tgt), tgt, landmarks=landmarks, landmark_weight=weight)
     R, rep = project_registration(template, R_sr, tgt.vertices, tgt.faces)
     m = evaluate(template, R, tgt, None, None)
     for k in ("landmark_mean", "landmark_median", "landmark_per_point_mm"):
         m[k] = sr_metrics[k]  # the same landmarks
     m["seconds"] = sr_metrics["seconds"] + time.time() - t0
     m["projection"] = rep.to_dict()
-    if method == "sr_refine":  # what its ICP's landmark term was (a cached result keeps the one it was made with)
+    if method in ICP_METHODS:  # what its ICP's landmark term was (a cached result keeps the one it was made with)
         m["refine_landmarks"] = None if landmarks is None else {"pairs": len(landmarks[0]), "weight": weight}
         if landmarks is not None and groups is not None:
             m["refine_landmarks"].update(groups)
@@ -428,9 +447,10 @@ OLD_LIGHTS = "renderer default: upper-left key, right fill"
 VMAX_MM = 10.0  # colour scale of the heat-maps: blue 0 mm -> green -> red >= 10 mm
 
 
-def heatmap(template, results, method: str, path: Path):
+def heatmap(template, results, method: str, path: Path, vmax: float | None = None):
     """Mean per-vertex correspondence error of ``method`` over all targets, painted on the template
-    (blue 0 mm, green 5 mm, red >= ``VMAX_MM``; grey where there is no ground truth)."""
+    (blue 0 mm, green at half ``vmax``, red >= ``vmax`` mm, default :data:`VMAX_MM`; grey where there
+    is no ground truth)."""
     from sphear_core.io.png import write_png
     from sphear_core.render import contact_sheet, look_at, shade
 
@@ -443,7 +463,7 @@ def heatmap(template, results, method: str, path: Path):
     n = len(e)
     F = template.faces[template.skin_faces]
     V = template.vertices[:n].astype(np.float64)
-    vmax = VMAX_MM
+    vmax = VMAX_MM if vmax is None else float(vmax)
     t = np.clip(np.nan_to_num(e) / vmax, 0, 1)
     col = np.stack([np.clip(1.5 * t, 0, 1), np.clip(1.5 - np.abs(3 * t - 1.5), 0, 1), np.clip(1.5 - 1.5 * t, 0, 1)], 1)
     col[~np.isfinite(e)] = 0.6  # grey: no ground truth
@@ -470,7 +490,9 @@ def main(argv=None) -> int:
     ap.add_argument("--kinds", default="both", choices=("both", "neutral", "expr"),
                     help="neutral targets, targets with a random expression, or both (default)")
     ap.add_argument("--start", type=int, default=0, help="first target index (targets start .. start + n - 1)")
-    ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    ap.add_argument("--methods", nargs="+", default=list(DEFAULT_METHODS), choices=METHODS,
+                    help="default: all but the oracle gt_refine (register()'s ICP started from the ground truth, "
+                         "derived from sr like sr_refine)")
     ap.add_argument("--steps", type=int, default=3000, help="spherical registration steps")
     ap.add_argument("--landmarks", default="auto", choices=("auto", "gt"),
                     help="auto: 16 views + FaceMesh for every method; gt: oracle landmarks (registration alone)")
@@ -500,13 +522,17 @@ def main(argv=None) -> int:
     ap.add_argument("--drop-landmarks", nargs="+", default=[], metavar="GROUP",
                     help="leave these template landmark groups (e.g. face_oval) out for every method; use a "
                          "cache of its own, since cached targets keep the landmarks they were computed with")
+    ap.add_argument("--heatmap-vmax", type=float, default=VMAX_MM,
+                    help=f"error (mm) the heat-maps paint red (default {VMAX_MM}; blue is 0)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--collect-only", action="store_true",
                     help="compute nothing: table, JSON and heat-maps from the targets already finished")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "registration"))
     args = ap.parse_args(argv)
+    if not args.heatmap_vmax > 0:
+        ap.error(f"--heatmap-vmax must be > 0 mm, got {args.heatmap_vmax}")
     if set(DERIVED) & set(args.methods) and "sr" not in args.methods and not args.collect_only:
-        ap.error("sr_proj and sr_refine are derived from sr: pass it too")
+        ap.error("sr_proj, sr_refine and gt_refine are derived from sr: pass it too")
     if args.all_template_landmarks and "sr" in args.methods and not args.collect_only:
         ap.error("--all-template-landmarks applies to the baselines only (register() always leaves out the "
                  "unreliable template points); pass --methods without sr, or --collect-only")
@@ -585,7 +611,7 @@ def main(argv=None) -> int:
                 summary[f"{variant}/{ours}_over_nricp"] = ratio
                 print(f"{variant}: {LABELS[ours]} / NR-ICP face correspondence on the {len(both)} targets with both: "
                       + ", ".join(f"{k.split('_')[0]} {v:.2f}" for k, v in ratio.items() if k != "n_targets")
-                      + " (target <= 0.33)")
+                      + (" (an oracle: the truth was its start)" if ours in ORACLES else " (target <= 0.33)"))
     # MakeHuman: the same registrations against the second ground truth (the older NR-ICP map)
     for variant in [v for v in args.variants if v.startswith("mh_")]:
         cells = {}
@@ -619,12 +645,15 @@ def main(argv=None) -> int:
     # heat-maps and landmark errors per source: ICT-FaceKit (exact ground truth), MakeHuman (a map's)
     for prefix, group in (("", [r for r in results if not r["variant"].startswith("mh_")]),
                           ("mh_", [r for r in results if r["variant"].startswith("mh_")])):
-        for method in ("sr", "sr_refine", "nricp"):
+        for method in ("sr", "sr_refine", "nricp", "gt_refine"):
             if method in args.methods and any(method in r["methods"] for r in group):
-                hm = heatmap(template, group, method, out / f"heatmap_{prefix}{method}.png")
+                hm = heatmap(template, group, method, out / f"heatmap_{prefix}{method}.png", args.heatmap_vmax)
                 if method != "nricp":
                     summary[f"heatmap_{prefix}{method}_mean_mm"] = hm
         if not group:
+            continue
+        if args.landmarks == "gt":  # every method had the ground truth's landmarks: there is no error to report
+            print(f"{'MakeHuman ' if prefix else ''}landmarks: the ground truth's (--landmarks gt)")
             continue
         # per-landmark error of the automatic landmarks (the same for every method), by FaceMesh group
         per = np.array([r["methods"][next(iter(r["methods"]))]["landmark_per_point_mm"] for r in group])
@@ -651,6 +680,7 @@ def main(argv=None) -> int:
             # the learned landmark correction, per target (targets from before stop 23 were not corrected)
             "landmark_correction": dict(Counter("applied" if r["landmarks"].get("correction", {}).get("applied")
                                                 else "not applied" for r in results)),
+            "heatmap_vmax_mm": args.heatmap_vmax,
             "threads": args.threads, "n_per_cell": args.n, "cpu_count": os.cpu_count()}
     (out / "registration.json").write_text(json.dumps({"meta": meta, "summary": summary}, indent=1, default=float))
     print(f"wrote {out / 'registration.json'}")

@@ -299,3 +299,38 @@ def test_benchmark_refuses_a_cache_whose_icp_had_other_landmark_groups(tmp_path)
         bench.run_target(None, None, 0, "clean", False, args, tmp_path)
     args.methods = ["sr", "nricp"]  # a table without SR + ICP refine mixes nothing
     assert bench.run_target(None, None, 0, "clean", False, args, tmp_path) == cached
+
+
+def test_benchmark_oracle_icp_starts_from_the_truth_and_is_asked_for_by_name(tmp_path):
+    """gt_refine, register()'s ICP started from the ground truth (where it ends bounds what a better SR
+    result could give), starts from each template vertex's ground truth where there is one and from the
+    SR result elsewhere; it is not among the default methods, and its cached landmark groups are
+    checked as SR + ICP refine's are."""
+    import argparse
+    import json
+    from types import SimpleNamespace
+
+    bench = _benchmark()
+    rng = np.random.default_rng(0)
+    R_sr = rng.normal(size=(12, 3))
+    gt = rng.normal(size=(10, 3))
+    valid = np.ones(10, bool)
+    valid[[2, 5]] = False
+    gt[5] = np.nan
+    tgt = SimpleNamespace(gt_vertices=gt, gt_valid=valid)
+    before = R_sr.copy()
+    start = bench.icp_start("gt_refine", R_sr, tgt)
+    assert np.array_equal(start[valid.nonzero()[0]], gt[valid])
+    assert np.array_equal(start[[2, 5, 10, 11]], R_sr[[2, 5, 10, 11]])  # no ground truth: the SR result
+    assert np.array_equal(bench.icp_start("sr_refine", R_sr, tgt), R_sr)
+    assert np.array_equal(R_sr, before)  # the SR result itself is left as it was
+    assert "gt_refine" in bench.DERIVED and "gt_refine" in bench.ICP_METHODS
+    assert "gt_refine" not in bench.DEFAULT_METHODS and "sr_refine" in bench.DEFAULT_METHODS
+
+    args = argparse.Namespace(drop_landmarks=[], methods=["sr", "gt_refine"], collect_only=True,
+                              refine_landmark_groups=[("lips", 1.0)], refine_landmark_robust=None)
+    cached = {"landmarks": {}, "methods": {"gt_refine": {"refine_landmarks": {
+        "pairs": 40, "weight": 10.0, "groups": {"lips": 1.0, "nose": 1.0}, "robust_m": {}}}}}
+    (tmp_path / "clean_neutral_00.json").write_text(json.dumps(cached))
+    with pytest.raises(SystemExit, match="ICP from the truth was made with the ICP landmark groups"):
+        bench.run_target(None, None, 0, "clean", False, args, tmp_path)
