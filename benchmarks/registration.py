@@ -222,6 +222,16 @@ def run_target(template, ict, idx, variant, expression, args, cache: Path) -> di
         lock.unlink(missing_ok=True)
 
 
+def steps_run(results) -> str:
+    """The SR steps the targets ``results`` were registered with, as each records it ("2000", "2000, 10000"),
+    and how many do not say (targets run before stop 30 recorded none)."""
+    steps = [r["methods"]["sr"].get("steps") for r in results if "sr" in r.get("methods", {})]
+    known = sorted({int(k) for k in steps if k is not None})
+    unknown = sum(k is None for k in steps)
+    text = ", ".join(map(str, known)) if known else "not recorded"
+    return text + (f" ({unknown} of {len(steps)} targets do not say)" if known and unknown else "")
+
+
 def _same_numbers(a: dict, b: dict) -> bool:
     return a.keys() == b.keys() and all(np.isclose(a[k], b[k]) for k in a)
 
@@ -431,6 +441,8 @@ def _run_target(template, ict, idx, variant, expression, args, name: str, out: P
         m = evaluate(template, R, tgt, lm_gt, P)
         np.save(out.with_name(f"{name}_{method}.npy"), np.asarray(R, np.float32))  # for re-evaluation
         m["seconds"] = dt
+        if method == "sr":
+            m["steps"] = args.steps  # what the table reports, also when it is collected later
         result["methods"][method] = m
         print(f"  {name} {method:10s} corr(face) {m['corr_face_mean']:.3f} mm  s2t {m['s2t_mean']:.3f} mm  "
               f"{dt:.0f} s", flush=True)
@@ -561,7 +573,8 @@ def main(argv=None) -> int:
         return 1
     # table like Tab. 2: method x (neutral, expression), per variant
     rows = []
-    print(f"\nmean per-vertex correspondence error on the face (mm, mean +- std over targets); steps={args.steps}")
+    print(f"\nmean per-vertex correspondence error on the face (mm, mean +- std over targets); SR steps "
+          f"{steps_run(results)}")
     hdr = f"{'variant':8s} {'method':20s} {'neutral':>16s} {'expressions':>16s} {'s2t':>7s} {'s2t skin':>9s} {'t2s':>7s} {'lmk':>7s} {'sec':>7s}"
     print(hdr)
     summary = {}
@@ -667,7 +680,7 @@ def main(argv=None) -> int:
         print("%sautomatic landmark error vs ground truth (mm): mean %.2f, median %.2f; by group: %s" % (
             "MakeHuman " if prefix else "", np.nanmean(per), np.nanmedian(per),
             ", ".join(f"{k} {v:.2f}" for k, v in groups.items())))
-    meta = {"steps": args.steps, "refine": args.refine, "landmarks": args.landmarks,
+    meta = {"steps": args.steps, "sr_steps_run": steps_run(results), "refine": args.refine, "landmarks": args.landmarks,
             "template_landmarks": args.template_landmarks, "w_def": args.w_def,
             "refine_landmarks": {**_icp_groups(args), "weight": args.refine_landmark_weight},
             "template_landmark_max_offset_mm": None if args.all_template_landmarks else 10.0,

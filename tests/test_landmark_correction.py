@@ -334,3 +334,14 @@ def test_benchmark_oracle_icp_starts_from_the_truth_and_is_asked_for_by_name(tmp
     (tmp_path / "clean_neutral_00.json").write_text(json.dumps(cached))
     with pytest.raises(SystemExit, match="ICP from the truth was made with the ICP landmark groups"):
         bench.run_target(None, None, 0, "clean", False, args, tmp_path)
+
+
+def test_benchmark_table_reports_the_steps_its_targets_were_registered_with():
+    """The table and JSON give the SR steps each cached target recorded, not the command line's (a
+    --collect-only run without --steps used to print its default)."""
+    bench = _benchmark()
+    done = [{"methods": {"sr": {"steps": 2000}}}, {"methods": {"sr": {"steps": 2000}, "nricp": {}}}]
+    assert bench.steps_run(done) == "2000"
+    assert bench.steps_run(done + [{"methods": {"sr": {"steps": 10000}}}]) == "2000, 10000"
+    assert bench.steps_run(done + [{"methods": {"sr": {}}}]) == "2000 (1 of 3 targets do not say)"
+    assert bench.steps_run([{"methods": {"sr": {}}}, {"methods": {"nricp": {}}}]) == "not recorded"
