@@ -167,14 +167,13 @@ def run_target(template, ict, idx, variant, expression, args, cache: Path) -> di
     if done is not None and done["landmarks"].get("dropped_groups", []) != list(args.drop_landmarks):
         raise SystemExit(f"{out}: cached with landmark groups {done['landmarks'].get('dropped_groups', [])} left "
                          f"out, not {list(args.drop_landmarks)}; use another --out")
+    asked = _icp_groups(args)
     for icp in ICP_METHODS:
         made = (done or {}).get("methods", {}).get(icp, {}).get("refine_landmarks") or {}
-        if icp in args.methods and "groups" in made:
-            asked = _icp_groups(args)
-            if any(not _same_numbers(made[k], asked[k]) for k in asked):
-                raise SystemExit(f"{out}: its {LABELS[icp]} was made with the ICP landmark groups {made['groups']}, "
-                                 f"robust {made['robust_m']} (m), not {asked['groups']}, robust {asked['robust_m']}; "
-                                 f"use another --out (a copy of this one without its {icp} results recomputes them)")
+        if icp in args.methods and "groups" in made and any(not _same_numbers(made[k], asked[k]) for k in asked):
+            raise SystemExit(f"{out}: its {LABELS[icp]} was made with the ICP landmark groups {made['groups']}, "
+                             f"robust {made['robust_m']} (m), not {asked['groups']}, robust {asked['robust_m']}; "
+                             f"use another --out (a copy of this one without its {icp} results recomputes them)")
     # a finished target without a derived method gets it from its saved SR result (targets from
     # before the SR vertices were saved have none and keep their methods)
     add = [m for m in DERIVED if done is not None and m in args.methods and m not in done["methods"]
@@ -573,8 +572,8 @@ def main(argv=None) -> int:
         return 1
     # table like Tab. 2: method x (neutral, expression), per variant
     rows = []
-    print(f"\nmean per-vertex correspondence error on the face (mm, mean +- std over targets); SR steps "
-          f"{steps_run(results)}")
+    sr_steps = steps_run(results)
+    print(f"\nmean per-vertex correspondence error on the face (mm, mean +- std over targets); SR steps {sr_steps}")
     hdr = f"{'variant':8s} {'method':20s} {'neutral':>16s} {'expressions':>16s} {'s2t':>7s} {'s2t skin':>9s} {'t2s':>7s} {'lmk':>7s} {'sec':>7s}"
     print(hdr)
     summary = {}
@@ -680,7 +679,7 @@ def main(argv=None) -> int:
         print("%sautomatic landmark error vs ground truth (mm): mean %.2f, median %.2f; by group: %s" % (
             "MakeHuman " if prefix else "", np.nanmean(per), np.nanmedian(per),
             ", ".join(f"{k} {v:.2f}" for k, v in groups.items())))
-    meta = {"steps": args.steps, "sr_steps_run": steps_run(results), "refine": args.refine, "landmarks": args.landmarks,
+    meta = {"steps": args.steps, "sr_steps_run": sr_steps, "refine": args.refine, "landmarks": args.landmarks,
             "template_landmarks": args.template_landmarks, "w_def": args.w_def,
             "refine_landmarks": {**_icp_groups(args), "weight": args.refine_landmark_weight},
             "template_landmark_max_offset_mm": None if args.all_template_landmarks else 10.0,

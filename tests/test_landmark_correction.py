@@ -302,8 +302,8 @@ def test_benchmark_refuses_a_cache_whose_icp_had_other_landmark_groups(tmp_path)
 
 
 def test_benchmark_oracle_icp_starts_from_the_truth_and_is_asked_for_by_name(tmp_path):
-    """gt_refine, register()'s ICP started from the ground truth (where it ends bounds what a better SR
-    result could give), starts from each template vertex's ground truth where there is one and from the
+    """gt_refine, register()'s ICP started from the ground truth (how far its own minimum lies from the
+    truth, whatever the start), starts from each template vertex's ground truth where there is one and from the
     SR result elsewhere; it is not among the default methods, and its cached landmark groups are
     checked as SR + ICP refine's are."""
     import argparse
