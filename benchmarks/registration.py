@@ -42,12 +42,14 @@ from sphear_core.cli import add_refine_landmark_arguments, refine_landmark_optio
 from sphear_core.landmarks.multiview import LANDMARK_LIGHTS  # noqa: E402
 from sphear_core.ops.proximity import ExactSurfaceProjector as SurfaceProjector  # noqa: E402
 from sphear_core.registration import baselines  # noqa: E402
+from sphear_core.registration.nricp import PRIORS  # noqa: E402
 from sphear_core.registration.pipeline import (  # noqa: E402
     ADAPTIVE_SAMPLING,
     LR_WARMUP_MAX,
     REFINE_LANDMARK_GROUPS,
     REFINE_LANDMARK_ROBUST,
     REFINE_LANDMARK_WEIGHT,
+    REFINE_PRIOR,
     W_DEF,
 )
 from sphear_core.registration.synthetic import make_mh_target, make_target  # noqa: E402
@@ -169,11 +171,16 @@ def run_target(template, ict, idx, variant, expression, args, cache: Path) -> di
                          f"out, not {list(args.drop_landmarks)}; use another --out")
     asked = _icp_groups(args)
     for icp in ICP_METHODS:
-        made = (done or {}).get("methods", {}).get(icp, {}).get("refine_landmarks") or {}
+        cached_icp = (done or {}).get("methods", {}).get(icp)
+        made = (cached_icp or {}).get("refine_landmarks") or {}
         if icp in args.methods and "groups" in made and any(not _same_numbers(made[k], asked[k]) for k in asked):
             raise SystemExit(f"{out}: its {LABELS[icp]} was made with the ICP landmark groups {made['groups']}, "
                              f"robust {made['robust_m']} (m), not {asked['groups']}, robust {asked['robust_m']}; "
                              f"use another --out (a copy of this one without its {icp} results recomputes them)")
+        if icp in args.methods and cached_icp is not None and _made_prior(cached_icp) != args.refine_prior:
+            raise SystemExit(f"{out}: its {LABELS[icp]} was made with the ICP prior {_made_prior(cached_icp)}, not "
+                             f"{args.refine_prior}; pass --refine-prior {_made_prior(cached_icp)}, or use another --out "
+                             f"(a copy of this one without its {icp} results recomputes them)")
     # a finished target without a derived method gets it from its saved SR result (targets from
     # before the SR vertices were saved have none and keep their methods)
     add = [m for m in DERIVED if done is not None and m in args.methods and m not in done["methods"]
@@ -212,7 +219,7 @@ def run_target(template, ict, idx, variant, expression, args, cache: Path) -> di
                 marks = _icp_landmarks(template, args, P)
             for m in add:
                 done["methods"][m] = _derived(m, template, R, tgt, done["methods"]["sr"], marks,
-                                              args.refine_landmark_weight, _icp_groups(args))
+                                              args.refine_landmark_weight, _icp_groups(args), args.refine_prior)
                 print(f"  {name} {m:10s} corr(face) {done['methods'][m]['corr_face_mean']:.3f} mm", flush=True)
             _write_json(out, done)
             return done
@@ -267,12 +274,13 @@ def _target(template, ict, idx, variant, expression, name):
 
 
 def refine_sr(template, R_sr, tgt, *, cover: bool = True, cover_points: int | None = None, landmarks=None,
-              landmark_weight: float | None = None) -> np.ndarray:
+              landmark_weight: float | None = None, prior: str = REFINE_PRIOR) -> np.ndarray:
     """The SR result refined by register()'s non-rigid ICP (``cover``: its coverage term), in the
     template frame of the SR result's Procrustes fit to the template instead of register's
     landmark similarity (``cover_points``: the term's scan points, default register()'s;
     ``landmarks``, ``landmark_weight``: its landmark term, as refine_nricp takes them, weight
-    default register()'s). Returns the template vertices, not yet projected onto the scan."""
+    default register()'s; ``prior``: its smoothness prior). Returns the template vertices, not yet projected
+    onto the scan."""
     from sphear_core.registration.baselines import landmark_procrustes
     from sphear_core.registration.pipeline import REFINE_ITERATIONS, REFINE_LANDMARK_WEIGHT, refine_nricp
     from sphear_core.registration.prior import outer_skin
@@ -283,7 +291,7 @@ def refine_sr(template, R_sr, tgt, *, cover: bool = True, cover_points: int | No
     R[: template.n_skin_vertices] = refine_nricp(template, ids, R, tgt.vertices, tgt.faces, sim,
                                                  iterations=REFINE_ITERATIONS, cover=cover, cover_points=cover_points,
                                                  landmarks=landmarks, landmark_weight=REFINE_LANDMARK_WEIGHT
-                                                 if landmark_weight is None else landmark_weight)
+                                                 if landmark_weight is None else landmark_weight, prior=prior)
     return R
 
 
@@ -299,19 +307,20 @@ def icp_start(method: str, R_sr: np.ndarray, tgt) -> np.ndarray:
 
 
 def _derived(method: str, template, R_sr, tgt, sr_metrics: dict, landmarks=None,
-             landmark_weight: float | None = None, groups: dict | None = None) -> dict:
+             landmark_weight: float | None = None, groups: dict | None = None, prior: str = REFINE_PRIOR) -> dict:
     """Metrics of the SR result projected onto the scan, as register(project="scan") does it
     (sr_proj), or refined by non-rigid ICP (:func:`refine_sr`, with the landmark pairs ``landmarks``
     at ``landmark_weight``, made from the landmark ``groups`` (:func:`_icp_groups`), which are recorded
-    with the result) and then projected, as register() does it by default (sr_refine); gt_refine is
-    the same ICP started from the ground truth (:func:`icp_start`)."""
+    with the result, as is its smoothness ``prior``) and then projected, as register() does it by default
+    (sr_refine); gt_refine is the same ICP started from the ground truth (:func:`icp_start`)."""
     from sphear_core.registration.pipeline import project_registration
 
     t0 = time.time()
     R_sr = np.asarray(R_sr, np.float64)
     weight = REFINE_LANDMARK_WEIGHT if landmark_weight is None else landmark_weight
     if method in ICP_METHODS:
-        R_sr = refine_sr(template, icp_start(method, R_sr, tgt), tgt, landmarks=landmarks, landmark_weight=weight)
+        R_sr = refine_sr(template, icp_start(method, R_sr, tgt), tgt, landmarks=landmarks, landmark_weight=weight,
+                         prior=prior)
     R, rep = project_registration(template, R_sr, tgt.vertices, tgt.faces)
     m = evaluate(template, R, tgt, None, None)
     for k in ("landmark_mean", "landmark_median", "landmark_per_point_mm"):
@@ -322,7 +331,14 @@ def _derived(method: str, template, R_sr, tgt, sr_metrics: dict, landmarks=None,
         m["refine_landmarks"] = None if landmarks is None else {"pairs": len(landmarks[0]), "weight": weight}
         if landmarks is not None and groups is not None:
             m["refine_landmarks"].update(groups)
+        m["refine_prior"] = prior
     return m
+
+
+def _made_prior(made: dict) -> str:
+    """The smoothness prior a cached ICP result was made with (``made``: its metrics); results from before it
+    was recorded (stop 31) were made with stop 24-30's default, the deformation prior."""
+    return made.get("refine_prior", "deformation")
 
 
 def _sr_options(args) -> dict:
@@ -449,7 +465,7 @@ def _run_target(template, ict, idx, variant, expression, args, name: str, out: P
             for d in DERIVED:
                 if d in args.methods:
                     result["methods"][d] = _derived(d, template, R, tgt, m, _icp_landmarks(template, args, P),
-                                                    args.refine_landmark_weight, _icp_groups(args))
+                                                    args.refine_landmark_weight, _icp_groups(args), args.refine_prior)
     _write_json(out, result)
     return result
 
@@ -523,6 +539,8 @@ def main(argv=None) -> int:
                     help="the ICP's landmark term (sr_refine; default register()'s, "
                          f"{REFINE_LANDMARK_WEIGHT}; 0 leaves it out)")
     add_refine_landmark_arguments(ap)  # register()'s defaults
+    ap.add_argument("--refine-prior", default=REFINE_PRIOR, choices=PRIORS,
+                    help=f"the ICP's smoothness prior (sr_refine, gt_refine; default register()'s, {REFINE_PRIOR})")
     ap.add_argument("--no-prior", action="store_true", help="train from scratch (the paper's setting)")
     ap.add_argument("--adaptive", type=float, default=None,
                     help=f"SR error-driven sampling fraction (default: register()'s, {ADAPTIVE_SAMPLING}; 0 = paper)")
@@ -682,6 +700,7 @@ def main(argv=None) -> int:
     meta = {"steps": args.steps, "sr_steps_run": sr_steps, "refine": args.refine, "landmarks": args.landmarks,
             "template_landmarks": args.template_landmarks, "w_def": args.w_def,
             "refine_landmarks": {**_icp_groups(args), "weight": args.refine_landmark_weight},
+            "refine_prior": args.refine_prior,
             "template_landmark_max_offset_mm": None if args.all_template_landmarks else 10.0,
             "refine_steps": args.refine_steps, "prior": not args.no_prior,
             "dropped_landmark_groups": args.drop_landmarks, "first_target": args.start,

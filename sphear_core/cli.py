@@ -333,8 +333,9 @@ def build_parser() -> argparse.ArgumentParser:
                         f"{REFINE_ITERATIONS}; not in the paper: takes out the embedding's local folds and blur; 0 "
                         "with --project none gives the paper's R = g(f(V_t, c_t), c_s))")
     p.add_argument("--refine-prior", choices=PRIORS, default=REFINE_PRIOR,
-                   help=f"the non-rigid ICP's smoothness prior (default {REFINE_PRIOR}): alike deformation gradients "
-                        "of neighbouring triangles, or the template's uniform-Laplacian coordinates (the older default)")
+                   help=f"the non-rigid ICP's smoothness prior (default {REFINE_PRIOR}): rigid: alike deformation "
+                        "gradients of neighbouring triangles, each pulled to its nearest rotation; deformation: the same, "
+                        "each pulled to the identity; laplacian: the template's uniform-Laplacian coordinates")
     p.add_argument("--refine-landmark-weight", type=float, default=REFINE_LANDMARK_WEIGHT,
                    help=f"weight of the non-rigid ICP's pull of the template's landmarks to the scan's (default "
                         f"{REFINE_LANDMARK_WEIGHT}, times each group's: "

@@ -282,7 +282,7 @@ def test_benchmark_refuses_a_cache_whose_icp_had_other_landmark_groups(tmp_path)
 
     bench = _benchmark()
     args = argparse.Namespace(drop_landmarks=[], methods=["sr", "sr_refine"], collect_only=True,
-                              refine_landmark_groups=None, refine_landmark_robust=None)
+                              refine_landmark_groups=None, refine_landmark_robust=None, refine_prior="deformation")
     made = bench._icp_groups(args)
     assert made == {"groups": dict(bench.REFINE_LANDMARK_GROUPS), "robust_m": dict(bench.REFINE_LANDMARK_ROBUST)}
     cached = {"landmarks": {}, "methods": {"sr_refine": {"refine_landmarks": {"pairs": 69, "weight": 10.0, **made}}}}
@@ -299,6 +299,43 @@ def test_benchmark_refuses_a_cache_whose_icp_had_other_landmark_groups(tmp_path)
         bench.run_target(None, None, 0, "clean", False, args, tmp_path)
     args.methods = ["sr", "nricp"]  # a table without SR + ICP refine mixes nothing
     assert bench.run_target(None, None, 0, "clean", False, args, tmp_path) == cached
+
+
+def test_benchmark_records_the_icp_prior_and_refuses_a_cache_made_with_another(tmp_path, monkeypatch):
+    """The ICP's smoothness prior (--refine-prior) reaches the ICP and is recorded with each SR + ICP
+    refine result; a cached one made with another prior is refused instead of mixed into the table,
+    and one from before the prior was recorded counts as the deformation prior (stops 24-30's default)."""
+    import argparse
+    import json
+    from types import SimpleNamespace
+
+    from sphear_core.registration import pipeline
+
+    bench = _benchmark()
+    seen = {}
+    monkeypatch.setattr(bench, "refine_sr", lambda template, R, tgt, **kw: seen.update(kw) or R)
+    monkeypatch.setattr(pipeline, "project_registration", lambda T, R, V, F: (R, SimpleNamespace(to_dict=dict)))
+    monkeypatch.setattr(bench, "evaluate", lambda *a: {})
+    sr = {"landmark_mean": 1.0, "landmark_median": 1.0, "landmark_per_point_mm": [], "seconds": 1.0}
+    tgt = SimpleNamespace(vertices=None, faces=None)
+    m = bench._derived("sr_refine", None, np.zeros((4, 3)), tgt, sr, None, 10.0, None, "rigid")
+    assert seen["prior"] == "rigid" and m["refine_prior"] == "rigid"
+
+    args = argparse.Namespace(drop_landmarks=[], methods=["sr", "sr_refine"], collect_only=True,
+                              refine_landmark_groups=None, refine_landmark_robust=None, refine_prior="rigid")
+    made = {"pairs": 69, "weight": 10.0, **bench._icp_groups(args)}
+    cached = {"landmarks": {}, "methods": {"sr_refine": {"refine_landmarks": made, "refine_prior": "rigid"}}}
+    (tmp_path / "clean_neutral_00.json").write_text(json.dumps(cached))
+    assert bench.run_target(None, None, 0, "clean", False, args, tmp_path) == cached
+    args.refine_prior = "deformation"
+    with pytest.raises(SystemExit, match="made with the ICP prior rigid, not deformation; pass --refine-prior rigid"):
+        bench.run_target(None, None, 0, "clean", False, args, tmp_path)
+    del cached["methods"]["sr_refine"]["refine_prior"]  # recorded before stop 31
+    (tmp_path / "clean_neutral_00.json").write_text(json.dumps(cached))
+    assert bench.run_target(None, None, 0, "clean", False, args, tmp_path) == cached
+    args.refine_prior = "rigid"
+    with pytest.raises(SystemExit, match="made with the ICP prior deformation, not rigid"):
+        bench.run_target(None, None, 0, "clean", False, args, tmp_path)
 
 
 def test_benchmark_oracle_icp_starts_from_the_truth_and_is_asked_for_by_name(tmp_path):
@@ -328,7 +365,8 @@ def test_benchmark_oracle_icp_starts_from_the_truth_and_is_asked_for_by_name(tmp
     assert "gt_refine" not in bench.DEFAULT_METHODS and "sr_refine" in bench.DEFAULT_METHODS
 
     args = argparse.Namespace(drop_landmarks=[], methods=["sr", "gt_refine"], collect_only=True,
-                              refine_landmark_groups=[("lips", 1.0)], refine_landmark_robust=None)
+                              refine_landmark_groups=[("lips", 1.0)], refine_landmark_robust=None,
+                              refine_prior="deformation")
     cached = {"landmarks": {}, "methods": {"gt_refine": {"refine_landmarks": {
         "pairs": 40, "weight": 10.0, "groups": {"lips": 1.0, "nose": 1.0}, "robust_m": {}}}}}
     (tmp_path / "clean_neutral_00.json").write_text(json.dumps(cached))

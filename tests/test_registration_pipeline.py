@@ -489,7 +489,7 @@ def test_point_to_plane_round_matches_a_direct_solve_of_the_coupled_system():
             C3 = kron(C, identity(3), format="csr")
             M, rhs = M + C3.T @ C3, rhs + C3.T @ points.ravel()
         direct = spsolve(M.tocsc(), rhs).reshape(n, 3)
-        got = _plane_step(x, V, LtL, 20.0, v, c, nrm, b, *((C, points) if cover else (None, None)))
+        got = _plane_step(x, LtL @ V, LtL, 20.0, v, c, nrm, b, *((C, points) if cover else (None, None)))
         assert np.abs(got - direct).max() < 1e-9, np.abs(got - direct).max()
         assert np.abs(direct - x).max() > 1e-4  # the round moves the skin
 
@@ -497,7 +497,10 @@ def test_point_to_plane_round_matches_a_direct_solve_of_the_coupled_system():
 def test_nricp_refinement_slides_a_registration_back_along_the_surface(template):
     """A registration slid sideways over the nose, each vertex still on the scan (a subdivided
     template): pulled to the closest points, the vertices stay nearly where they are and only the
-    prior drags them back; pulled to the tangent planes (the default) they slide back to the template."""
+    prior drags them back; pulled to the tangent planes (the default) they slide back to the template.
+    Under the rigid prior they slide back more slowly, a slide over the nose being
+    partly a turn, which it does not charge (4 rounds: 0.42 mm left against the deformation prior's
+    0.04; register()'s 30 rounds: 0.004 mm, scratch)."""
     import trimesh
 
     from sphear_core.ops.proximity import ExactSurfaceProjector
@@ -518,13 +521,16 @@ def test_nricp_refinement_slides_a_registration_back_along_the_surface(template)
     start = np.linalg.norm(slid - rest, axis=1)[moved].mean()
     sim = Similarity(1.0, np.eye(3), np.zeros(3))
     err, gap = {}, {}
-    for weight in (None, 0.1):
-        out = refine_nricp(template, ids, slid, S, G, sim, iterations=4, point_weight=weight)
-        err[weight] = np.linalg.norm(out - rest, axis=1)[moved].mean()
-        gap[weight] = onto.project(out[ids])[3].mean()
-    assert start > 1.5e-3 and err[None] < 0.5 * start, (start, err)  # 1.8 mm -> 0.6 mm
-    assert err[0.1] < 0.1 * err[None], err  # -> 0.04 mm
-    assert gap[0.1] < 1.5 * gap[None] + 1e-6 and gap[0.1] < 2e-5, gap  # and still on the scan
+    for prior in ("deformation", "rigid"):
+        for weight in (None, 0.1):
+            out = refine_nricp(template, ids, slid, S, G, sim, iterations=4, point_weight=weight, prior=prior)
+            err[prior, weight] = np.linalg.norm(out - rest, axis=1)[moved].mean()
+            gap[prior, weight] = onto.project(out[ids])[3].mean()
+    assert start > 1.5e-3 and err["deformation", None] < 0.5 * start, (start, err)  # 1.8 mm -> 0.67 mm
+    assert err["deformation", 0.1] < 0.1 * err["deformation", None], err  # -> 0.04 mm
+    assert err["rigid", 0.1] < 0.6 * err["rigid", None] and err["rigid", 0.1] < 0.3 * start, err  # 0.83, 0.42 mm
+    for prior in ("deformation", "rigid"):  # and still on the scan
+        assert gap[prior, 0.1] < 1.5 * gap[prior, None] + 1e-6 and gap[prior, 0.1] < 2e-5, gap
     for bad in (-0.1, np.nan, "0.1x", True):
         with pytest.raises(InputError, match="point_weight must be None or a number"):
             nricp_deform(template, onto, rest, ids, iterations=1, point_weight=bad)
@@ -685,11 +691,42 @@ def test_deformation_prior_leaves_similarities_alike_and_charges_a_bend():
         deformation_prior(V, np.vstack([F, [[0, 0, 1]]]))
 
 
-def test_deformation_prior_keeps_a_true_correspondence_that_the_laplacian_prior_drifts_from(template, ict):
+def test_rigid_prior_leaves_a_turned_surface_where_it_is_and_charges_a_stretch():
+    """Started on a copy of the template turned by 35 degrees, each vertex on its own turned place, the ICP
+    under the deformation prior is dragged along the surface by the identity pull; under the rigid
+    prior (each gradient pulled to its nearest rotation) nothing moves. A stretched copy is charged
+    by both."""
+    import types
+
+    from scipy.spatial.transform import Rotation
+
+    from sphear_core.ops.proximity import ExactSurfaceProjector
+    from sphear_core.registration.nricp import nricp_deform
+
+    V, F = _ico(3)
+    V = V * [1.0, 1.3, 0.8]
+    V = V + 0.02 * np.exp(-((V[:, 0] - 0.07) ** 2 + V[:, 1] ** 2) / 0.002)[:, None] * [1.0, 0.0, 0.0]  # a nose
+    T = types.SimpleNamespace(vertices=V, faces=F, skin_faces=np.arange(len(F)), n_skin_vertices=len(V))
+    turned = V @ Rotation.from_euler("xyz", [10, 30, -15], degrees=True).as_matrix().T
+    moved = {}
+    for name, X in (("turned", turned), ("stretched", V * [1.15, 1.0, 1.0])):
+        for prior in ("deformation", "rigid"):
+            out = nricp_deform(T, ExactSurfaceProjector(X, F), X, np.arange(len(V)), iterations=10, prior=prior,
+                               point_weight=0.1, stiffness=(30.0, 20.0))
+            moved[name, prior] = np.linalg.norm(out - X, axis=1).mean()
+    assert moved["turned", "rigid"] < 1e-7 and moved["turned", "deformation"] > 5e-3, moved
+    assert moved["stretched", "rigid"] > 1e-4 and moved["stretched", "deformation"] > 1e-4, moved
+    with pytest.raises(InputError, match="identity_weight must be a number"):
+        nricp_deform(T, ExactSurfaceProjector(V, F), V, np.arange(len(V)), iterations=1, prior="rigid",
+                     identity_weight=-0.1)
+
+
+def test_deformation_priors_keep_a_true_correspondence_that_the_laplacian_prior_drifts_from(template, ict):
     """Started from the ground truth on a re-tessellated ICT head (a seed no benchmark target has),
     the ICP, free to slide along the scan, drifts from it to where its prior is least: under the
-    template's Laplacian coordinates further than under deformation gradients (the default). Over
-    the first few rounds the two drift alike; the difference is where they settle."""
+    template's Laplacian coordinates further than under deformation gradients pulled to the identity,
+    (the default), and under those further than under deformation gradients pulled to their nearest
+    rotations. Over the first few rounds the priors drift alike; the difference is where they settle."""
     from sphear_core.ops.proximity import ExactSurfaceProjector
     from sphear_core.registration.baselines import landmark_procrustes
     from sphear_core.registration.nricp import nricp_deform
@@ -707,11 +744,12 @@ def test_deformation_prior_keeps_a_true_correspondence_that_the_laplacian_prior_
     face = ok & np.isin(template.vertex_part[:ns], [template.part_id(p) for p in ("face", "lips")])
     sim = landmark_procrustes(start[ids], rest[ids])
     drift = {}
-    for prior in ("laplacian", "deformation"):
+    for prior in ("laplacian", "deformation", "rigid"):
         out = refine_nricp(template, ids, start, tgt.vertices, tgt.faces, sim, prior=prior)  # register()'s 30 rounds
         drift[prior] = np.linalg.norm(out - truth, axis=1)[face].mean()
     assert REFINE_PRIOR == "deformation"
-    assert drift["deformation"] < 0.8 * drift["laplacian"], drift
+    assert drift["deformation"] < 0.8 * drift["laplacian"], drift  # 1.16 against 1.46 mm
+    assert drift["rigid"] < 0.9 * drift["deformation"], drift  # 0.90 mm
     with pytest.raises(InputError, match="refine_prior must be one of"):
         refine_nricp(template, ids, start, tgt.vertices, tgt.faces, sim, iterations=1, prior="cotangent")
     onto = ExactSurfaceProjector(sim.apply(tgt.vertices), tgt.faces)

@@ -19,12 +19,17 @@ COVER_GATE_M = 1e-3  # a scan point farther than this from the deformed skin pul
 COVER_MAX_M = 1e-2  # ... unless it is farther than this (a part of the scan the template does not model)
 
 
-PRIORS = ("laplacian", "deformation")
+PRIORS = ("laplacian", "deformation", "rigid")
 # The deformation prior's pull of each triangle's deformation gradient to the identity, relative to the pull
 # of neighbouring gradients to each other. Chosen at stop 24 on two ICT heads that are no benchmark target
 # (clean_neutral_100, clean_expr_100) from their SR results: face correspondence after register()'s ICP
 # 0.003 / 0.01 / 0.03 / 0.1 / 0.3: 1.357 / 1.259 / 1.198 / 1.251 / 1.381 mm (the Laplacian prior 1.448).
 IDENTITY_WEIGHT = 0.03
+# The rigid prior's pull of each gradient to its nearest rotation, on the same scale. Chosen at stop 31 on the
+# six tuning heads of index 100 (noise, holes, clean; neutral and expression; no benchmark target) from their SR
+# results: face correspondence after register()'s ICP, mean of the six, 0.03 / 0.1 / 0.3: 1.494 / 1.418 / 1.429 mm
+# (the deformation prior 1.519; docs/registration.md, *Its prior*).
+ROTATION_WEIGHT = 0.1
 
 
 def check_weight(w, name: str) -> None:
@@ -55,7 +60,7 @@ def check_scales(s, k: int, name: str) -> np.ndarray:
 def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: int = 12,
                  stiffness=(30.0, 1.0), exclude_faces: np.ndarray | None = None,
                  cover: tuple[np.ndarray, np.ndarray] | None = None, point_weight: float | None = None,
-                 prior: str = "laplacian", identity_weight: float = IDENTITY_WEIGHT,
+                 prior: str = "laplacian", identity_weight: float | None = None,
                  landmarks: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
                  landmark_weight: float | np.ndarray = 1.0,
                  landmark_scale: float | np.ndarray | None = None) -> np.ndarray:
@@ -78,6 +83,11 @@ def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: 
     similarity of the template costs it nothing but that pull, where the Laplacian prior charges
     each vertex its turned and scaled Laplacian coordinate; so, free to slide along the scan, the
     skin drifts less from where a correspondence that changes the head's shape smoothly puts it.
+    "rigid" is that prior with each gradient pulled, by ``identity_weight``, to its nearest rotation
+    instead of the identity, found anew each round from the current skin (the as-rigid-as-possible
+    local step of Sorkine & Alexa 2007, on deformation gradients): a turned patch (a cheek that faces
+    another way on this head, an open jaw) costs nothing, a stretched or sheared one does.
+    ``identity_weight`` None: :data:`IDENTITY_WEIGHT` for "deformation", :data:`ROTATION_WEIGHT` for "rigid".
     ``landmarks`` ``(vertex_ids (K, 3), bary (K, 3), points (K, 3))``: points on the template skin
     (barycentric in the skin triangles ``vertex_ids``) each pulled to its point (same frame as
     ``x``) every round, ``landmark_weight * |sum_i bary_i x_i - point|^2`` (a vertex's own
@@ -100,19 +110,24 @@ def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: 
     faces = template.faces[template.skin_faces]
     n = template.n_skin_vertices
     x0 = template.vertices[:n].astype(np.float64)
-    if prior == "deformation":
+    if prior in ("deformation", "rigid"):
+        if identity_weight is None:
+            identity_weight = IDENTITY_WEIGHT if prior == "deformation" else ROTATION_WEIGHT
         check_weight(identity_weight, "identity_weight")
+    pull = None  # the rigid prior's (gradient rows, triangle sizes): its rest moves every round
     if prior == "laplacian":
         A = skin_adjacency(faces, n)
         L = (diags(np.asarray(A.sum(1)).ravel()) - A).tocsr()
         Q, z0 = (L.T @ L).tocsr(), x0  # the prior's operator and rest, the same every round
         z = np.asarray(x, np.float64)
-    elif prior == "deformation":
-        Q, z0 = deformation_prior(x0, faces, identity_weight)
+    elif prior in ("deformation", "rigid"):
+        Q, z0, Id, h = _deformation_prior(x0, faces, identity_weight)
+        pull = (Id, h) if prior == "rigid" else None
         z = np.concatenate([x, _fourth_vertices(np.asarray(x, np.float64), faces)])  # each triangle's fourth vertex
     else:
         raise InputError(f"prior must be one of {PRIORS}, got {prior!r}")
     N = len(z0)  # unknowns: the skin's n vertices first, then any the prior adds
+    prior_rhs = Q @ z0  # the prior's linear term: it is least at z0
     if point_weight is not None:
         try:
             ok = not isinstance(point_weight, bool) and np.isfinite(float(point_weight)) and float(point_weight) >= 0
@@ -124,8 +139,6 @@ def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: 
         from sphear_core.ops.topology import face_normals
 
         surface_normals = face_normals(proj.vertices, proj.faces)
-    else:
-        prior_rhs = Q @ z0
     if cover is not None:
         inside = np.zeros(n, bool)
         inside[ids] = True
@@ -141,6 +154,10 @@ def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: 
     reuse: dict = {}  # the point-to-plane rounds' preconditioner
     for it in range(iterations):
         lam = stiffness[0] * (stiffness[1] / stiffness[0]) ** (it / max(iterations - 1, 1))
+        if pull is not None:
+            # each gradient's pull to its nearest rotation (the gradients' differences are 0 at the rest, so
+            # that is all of the linear term)
+            prior_rhs = identity_weight * (pull[0].T @ _rotation_rows(pull[0] @ z, pull[1]))
         x = z[:n]
         nrm = vertex_normals(x, faces)
         cp, f, _, dist = proj.project(x[ids], nrm[ids], min_cos=0.2)
@@ -166,7 +183,7 @@ def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: 
             solve = factorized(M.tocsc())
             z = np.stack([solve(rhs[:, k]) for k in range(3)], 1)
         else:
-            z = _plane_step(z, z0, Q, lam, ids[gate], cp[gate], surface_normals[f[gate]], point_weight, C, points,
+            z = _plane_step(z, prior_rhs, Q, lam, ids[gate], cp[gate], surface_normals[f[gate]], point_weight, C, points,
                             reuse=reuse)
     return z[:n]
 
@@ -219,6 +236,18 @@ def _fourth_vertices(x: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return x[faces[:, 0]] + c / np.sqrt(np.maximum(np.linalg.norm(c, axis=1, keepdims=True), 1e-20))
 
 
+def _rotation_rows(G: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """The rigid prior's rest for the gradient rows ``G`` (3 m, 3) of the current skin (the identity
+    pull's rows of :func:`_deformation_prior`, each gradient column j of triangle t at row j m + t,
+    scaled by the triangle's size ``h`` (m,)): the same rows of each triangle's nearest rotation
+    (polar decomposition, no reflection)."""
+    m = len(h)
+    Fg = (G.reshape(3, m, 3) / h[None, :, None]).transpose(1, 2, 0)  # (m, 3, 3): F_t[k, j]
+    U, _, Vt = np.linalg.svd(Fg)
+    U[:, :, 2] *= np.where(np.linalg.det(U @ Vt) < 0, -1.0, 1.0)[:, None]
+    return (h[None, :, None] * (U @ Vt).transpose(2, 0, 1)).reshape(3 * m, 3)
+
+
 def deformation_prior(x0: np.ndarray, faces: np.ndarray, identity_weight: float = IDENTITY_WEIGHT):
     """The deformation-gradient prior of :func:`nricp_deform` on a triangle mesh at rest (``x0``
     (n, 3), ``faces`` (F, 3)): ``(Q, z0)``, Q the (n + F, n + F) sparse matrix of the quadratic
@@ -228,6 +257,12 @@ def deformation_prior(x0: np.ndarray, faces: np.ndarray, identity_weight: float 
     fourth vertex included), plus ``identity_weight * |F_t - I|^2`` over the triangles, each term
     scaled by the squared mean side (root of twice the area) of its triangles, so that it is in
     square metres as the data term is; ``Q z0`` is its linear term (the form is least at the rest)."""
+    return _deformation_prior(x0, faces, identity_weight)[:2]
+
+
+def _deformation_prior(x0: np.ndarray, faces: np.ndarray, identity_weight: float):
+    """:func:`deformation_prior`'s ``(Q, z0)``, and the identity pull's rows ``Id`` (3 m, n + m) and
+    each triangle's size ``h`` (m,): ``Id @ z`` is every triangle's gradient, column by column, times h."""
     from scipy.sparse import coo_matrix, diags, vstack
 
     from sphear_core.ops.topology import face_pairs
@@ -255,14 +290,15 @@ def deformation_prior(x0: np.ndarray, faces: np.ndarray, identity_weight: float 
     S = vstack([diff @ d for d in D]).tocsr()
     Id = vstack([diags(h) @ d for d in D]).tocsr()
     Q = (S.T @ S + float(identity_weight) * (Id.T @ Id)).tocsr()
-    return Q, np.concatenate([np.asarray(x0, np.float64), v4])
+    return Q, np.concatenate([np.asarray(x0, np.float64), v4]), Id, h
 
 
-def _plane_step(x, x0, LtL, lam, v, c, normals, point_weight, C, points, *, rtol: float = 1e-10,
+def _plane_step(x, prior_rhs, LtL, lam, v, c, normals, point_weight, C, points, *, rtol: float = 1e-10,
                 max_rounds: int = 1000, reuse: dict | None = None):
     """One round of :func:`nricp_deform` with the point-to-plane data term, over its unknowns ``x``
-    (the skin, then any the prior adds), ``LtL`` the prior's operator and ``x0`` its rest. Each pulled vertex's
-    3 x 3 block ``n n^T + b I`` couples its coordinates, so the system is solved by conjugate
+    (the skin, then any the prior adds), ``LtL`` the prior's operator and ``prior_rhs`` its linear term
+    (``LtL`` times its rest). Each pulled vertex's 3 x 3 block ``n n^T + b I`` couples its
+    coordinates, so the system is solved by conjugate
     gradients from the current skin, preconditioned by the per-coordinate system with the block
     replaced by its mean eigenvalue (a factorisation of the size point-to-point uses; the prior,
     which dominates, is exact in it). Relative residual ``rtol``. ``reuse``: a dict kept across
@@ -274,7 +310,7 @@ def _plane_step(x, x0, LtL, lam, v, c, normals, point_weight, C, points, *, rtol
 
     n = len(x)
     K = 1e-3 * diags(np.ones(n)) + lam * LtL
-    rhs = 1e-3 * x + lam * (LtL @ x0)
+    rhs = 1e-3 * x + lam * prior_rhs
     if C is not None:
         K = K + C.T @ C
         rhs = rhs + C.T @ points

@@ -51,6 +51,11 @@ REFINE_POINT_WEIGHT = 0.1
 # clean_neutral_00. "deformation" (since stop 24) is the deformation-gradient prior (Sumner & Popovic 2004),
 # which a similarity leaves alike: 1.32 mm from the ground truth there (identity weight 0.01). On the 10 clean ICT
 # benchmark targets, not tuned on: 1.75 / 2.04 -> 1.34 / 1.90 mm, neutral / expressions (docs/registration.md).
+# "rigid" (stop 31, an option) pulls each gradient to its nearest rotation instead of the identity, so a patch
+# turned against the template's is not dragged along the scan: on the 30 held-out ICT benchmark targets 1.520 ->
+# 1.453 mm, lower on 24; but on the 5 clean MakeHuman ones higher on all 5 (4.733 -> 4.972 mm against the SR
+# stand-in map, 4.200 -> 4.561 against the NR-ICP one) and a looser fit to the scan (0.122 -> 0.130 mm), so it
+# is not the default (docs/registration.md, *Stop 31*).
 REFINE_PRIOR = "deformation"
 # The ICP's landmark term (refine_nricp's landmarks; since stop 25): the scan's automatic landmarks of these
 # FaceMesh groups pull the template's points of the same index (paired as register's L_lmks pairs them), each
@@ -681,7 +686,7 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
     ~2.5 / 2.9 to ~1.4 / 1.7 mm (neutral / expressions) and scan-to-template from ~0.4 to ~0.1
     mm. ``refine_iterations=0, project="none"`` gives the paper's ``R = g(f(V_t, c_t), c_s)``
     unchanged. ``refine_prior`` (default :data:`REFINE_PRIOR`): the ICP's smoothness prior,
-    "deformation" or "laplacian" (:func:`.nricp.nricp_deform`). ``refine_landmark_weight`` (default
+    "rigid", "deformation" or "laplacian" (:func:`.nricp.nricp_deform`). ``refine_landmark_weight`` (default
     :data:`REFINE_LANDMARK_WEIGHT`; 0 leaves the term out): the ICP also pulls the template's
     face-mesh landmarks to the scan's (paired as in L_lmks), the face oval's a twentieth as hard, and
     all but the lips' less the farther they stay off (:data:`REFINE_LANDMARK_GROUPS`,
@@ -958,8 +963,9 @@ def refine_nricp(template, outer_ids, R, scan_V, scan_F, sim, *, iterations: int
     most ``cover_points`` of them (default :data:`COVER_POINTS`). ``point_weight`` (default
     :data:`REFINE_POINT_WEIGHT`): the skin is pulled to the scan's tangent planes there, free to
     slide along them (:func:`~sphear_core.registration.nricp.nricp_deform`); None pulls it to the
-    closest points themselves. ``prior`` (default :data:`REFINE_PRIOR`): the smoothness prior,
-    "deformation" (deformation gradients) or "laplacian" (the template's Laplacian coordinates).
+    closest points themselves. ``prior`` (default :data:`REFINE_PRIOR`): the smoothness prior, "rigid"
+    (deformation gradients, each pulled to its nearest rotation), "deformation" (the same, pulled to the
+    identity) or "laplacian" (the template's Laplacian coordinates).
     ``landmarks`` ``(face (K,), bary (K, 3), points (K, 3)[, weights (K,)[, scales (K,)]])``: template
     surface points (faces of ``template.faces`` on the skin, barycentric) and the scan landmarks they
     belong at (scan coordinates; rows with a NaN point are left out), each pulled there with
