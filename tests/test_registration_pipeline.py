@@ -498,9 +498,9 @@ def test_nricp_refinement_slides_a_registration_back_along_the_surface(template)
     """A registration slid sideways over the nose, each vertex still on the scan (a subdivided
     template): pulled to the closest points, the vertices stay nearly where they are and only the
     prior drags them back; pulled to the tangent planes (the default) they slide back to the template.
-    Under the rigid prior they slide back more slowly, a slide over the nose being
-    partly a turn, which it does not charge (4 rounds: 0.42 mm left against the deformation prior's
-    0.04; register()'s 30 rounds: 0.004 mm, scratch)."""
+    Under the rigid prior they slide back more slowly, a slide over the nose being partly a turn, which
+    it does not charge (4 rounds: 0.42 mm left against the deformation prior's 0.04; register()'s 30
+    rounds: 0.004 mm, scratch)."""
     import trimesh
 
     from sphear_core.ops.proximity import ExactSurfaceProjector
@@ -692,10 +692,10 @@ def test_deformation_prior_leaves_similarities_alike_and_charges_a_bend():
 
 
 def test_rigid_prior_leaves_a_turned_surface_where_it_is_and_charges_a_stretch():
-    """Started on a copy of the template turned by 35 degrees, each vertex on its own turned place, the ICP
-    under the deformation prior is dragged along the surface by the identity pull; under the rigid
-    prior (each gradient pulled to its nearest rotation) nothing moves. A stretched copy is charged
-    by both."""
+    """Started on a turned copy of a bumpy ellipsoid (the mesh it deforms, as its own template), each
+    vertex on its own turned place, the ICP under the deformation prior is dragged along the surface by
+    the identity pull (44 mm in 10 rounds); under the rigid prior (each gradient pulled to its nearest
+    rotation) nothing moves. A stretched copy is charged by both."""
     import types
 
     from scipy.spatial.transform import Rotation
