@@ -725,8 +725,8 @@ def test_deformation_priors_keep_a_true_correspondence_that_the_laplacian_prior_
     """Started from the ground truth on a re-tessellated ICT head (a seed no benchmark target has),
     the ICP, free to slide along the scan, drifts from it to where its prior is least: under the
     template's Laplacian coordinates further than under deformation gradients pulled to the identity,
-    (the default), and under those further than under deformation gradients pulled to their nearest
-    rotations. Over the first few rounds the priors drift alike; the difference is where they settle."""
+    and under those further than under deformation gradients pulled to their nearest rotations (the
+    default). Over the first few rounds the priors drift alike; the difference is where they settle."""
     from sphear_core.ops.proximity import ExactSurfaceProjector
     from sphear_core.registration.baselines import landmark_procrustes
     from sphear_core.registration.nricp import nricp_deform
@@ -747,7 +747,7 @@ def test_deformation_priors_keep_a_true_correspondence_that_the_laplacian_prior_
     for prior in ("laplacian", "deformation", "rigid"):
         out = refine_nricp(template, ids, start, tgt.vertices, tgt.faces, sim, prior=prior)  # register()'s 30 rounds
         drift[prior] = np.linalg.norm(out - truth, axis=1)[face].mean()
-    assert REFINE_PRIOR == "deformation"
+    assert REFINE_PRIOR == "rigid"
     assert drift["deformation"] < 0.8 * drift["laplacian"], drift  # 1.16 against 1.46 mm
     assert drift["rigid"] < 0.9 * drift["deformation"], drift  # 0.90 mm
     with pytest.raises(InputError, match="refine_prior must be one of"):

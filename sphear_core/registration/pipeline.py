@@ -51,12 +51,14 @@ REFINE_POINT_WEIGHT = 0.1
 # clean_neutral_00. "deformation" (since stop 24) is the deformation-gradient prior (Sumner & Popovic 2004),
 # which a similarity leaves alike: 1.32 mm from the ground truth there (identity weight 0.01). On the 10 clean ICT
 # benchmark targets, not tuned on: 1.75 / 2.04 -> 1.34 / 1.90 mm, neutral / expressions (docs/registration.md).
-# "rigid" (stop 31, an option) pulls each gradient to its nearest rotation instead of the identity, so a patch
-# turned against the template's is not dragged along the scan: on the 30 held-out ICT benchmark targets 1.520 ->
-# 1.453 mm, lower on 24; but on the 5 clean MakeHuman ones higher on all 5 (4.733 -> 4.972 mm against the SR
-# stand-in map, 4.200 -> 4.561 against the NR-ICP one) and a looser fit to the scan (0.122 -> 0.130 mm), so it
-# is not the default (docs/registration.md, *Stop 31*).
-REFINE_PRIOR = "deformation"
+# "rigid" (stop 31; the default since stop 32) pulls each gradient to its nearest rotation instead of the
+# identity, so a patch turned against the template's is not dragged along the scan: on the 30 held-out ICT
+# benchmark targets 1.520 -> 1.453 mm, lower on 24. On MakeHuman it scored worse (5 clean: 4.733 -> 4.972 mm; 10
+# with noise or holes: 4.464 -> 4.539), but that ground truth is itself a registration refined under the Laplacian
+# prior, and a stand-in made so on ICT heads ranks the rigid prior below the deformation prior on 4 of 6 heads where
+# the truth ranks it above; and on seven MakeHuman heads the rigid prior leaves 1-31 folded or collapsed faces
+# where the deformation prior leaves 28-205 (docs/registration.md, *Stop 31*, *Stop 32*).
+REFINE_PRIOR = "rigid"
 # The ICP's landmark term (refine_nricp's landmarks; since stop 25): the scan's automatic landmarks of these
 # FaceMesh groups pull the template's points of the same index (paired as register's L_lmks pairs them), each
 # with REFINE_LANDMARK_WEIGHT times its group's weight here (a skin vertex's pull to the scan is 1). Where the
