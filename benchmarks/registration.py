@@ -8,9 +8,10 @@ template skin vertex is known exactly (the template was built on ICT's surface).
 sparse random mix of MakeHuman's expression units (``--kinds``; stop 15 and before: neutral
 only), cut and re-tessellated the same way, the holes placed from the ground truth of the
 template's chin and ears) have no exact correspondence: their ground truth is the committed template -> hm08 map
-(built by this registration, so it favours SR), and every method is also scored against the older
-NR-ICP map (``corr_face_mean_vs_nricp_map``, which favours NR-ICP). All methods get the same
-automatic landmarks (16 views, FaceMesh, triangulation, surface refinement).
+(built by this registration, refined by the Laplacian-prior ICP, so it favours SR and priors like that one), and
+every method is also scored against the older NR-ICP map (``corr_face_mean_vs_nricp_map``, which favours NR-ICP).
+The registered skin's folded or collapsed faces (``folded_faces``, the table's "folds") need no ground truth.
+All methods get the same automatic landmarks (16 views, FaceMesh, triangulation, surface refinement).
 
     python benchmarks/registration.py --n 5 --variants clean noise holes --steps 2000 --threads 1 --out DIR &
     python benchmarks/registration.py --n 5 --variants clean noise holes --steps 2000 --threads 1 --out DIR
@@ -96,11 +97,29 @@ def near_face_region(template, tgt, points) -> np.ndarray:
     return SurfaceProjector(np.nan_to_num(tgt.gt_vertices[:n]), face_region_faces(template)).project(points)[3] < 2e-3
 
 
+def folded_skin_faces(template, R) -> np.ndarray:
+    """(F_skin,) bool: the template skin's faces that the registration ``R`` (template vertices in scan
+    coordinates) folds over or collapses (:func:`~sphear_core.registration.source_maps.folded_faces`), in the
+    frame of a similarity of its outer skin onto the template's. Needs no ground truth."""
+    from sphear_core.registration.prior import outer_skin
+    from sphear_core.registration.source_maps import folded_faces
+
+    n = template.n_skin_vertices
+    rest = template.vertices[:n].astype(np.float64)
+    X = np.asarray(R, np.float64)[:n]
+    ids, _ = outer_skin(template)
+    sim = baselines.landmark_procrustes(X[ids], rest[ids])
+    return folded_faces(X, rest, template.faces[template.skin_faces], sim.matrix())
+
+
 def evaluate(template, R, tgt, lm_scan_gt, P_scan) -> dict:
-    """Correspondence error on the face region and all outer skin, surface distances, landmark error (mm);
-    for targets with further ground truths (MakeHuman) also the correspondence error under each."""
+    """Correspondence error on the face region and all outer skin, surface distances, landmark error (mm),
+    the skin's folded or collapsed faces (all, and those of the face region); for targets with further ground
+    truths (MakeHuman) also the correspondence error under each."""
     err, face, outer = _correspondence(template, R, tgt.gt_vertices, tgt.gt_valid)
     skin_F = template.faces[template.skin_faces]
+    folded = folded_skin_faces(template, R)
+    in_face = np.isin(template.face_part[template.skin_faces], [template.part_id(p) for p in FACE_PARTS])
     d_t2s = SurfaceProjector(tgt.vertices, tgt.faces).project(R[face])[3] * 1e3
     rng = np.random.default_rng(0)
     sample = tgt.vertices[rng.choice(len(tgt.vertices), size=min(20000, len(tgt.vertices)), replace=False)]
@@ -128,6 +147,7 @@ def evaluate(template, R, tgt, lm_scan_gt, P_scan) -> dict:
         "landmark_median": float(np.nanmedian(lm_err)) if found else float("nan"),
         "landmark_per_point_mm": np.nan_to_num(lm_err, nan=-1.0).astype(np.float32).tolist(),
         "per_vertex_error_mm": err.astype(np.float32).tolist(),
+        "folded_faces": int(folded.sum()), "folded_faces_face": int((folded & in_face).sum()),
         **other,
     }
 
@@ -592,7 +612,8 @@ def main(argv=None) -> int:
     rows = []
     sr_steps = steps_run(results)
     print(f"\nmean per-vertex correspondence error on the face (mm, mean +- std over targets); SR steps {sr_steps}")
-    hdr = f"{'variant':8s} {'method':20s} {'neutral':>16s} {'expressions':>16s} {'s2t':>7s} {'s2t skin':>9s} {'t2s':>7s} {'lmk':>7s} {'sec':>7s}"
+    hdr = (f"{'variant':8s} {'method':20s} {'neutral':>16s} {'expressions':>16s} {'s2t':>7s} {'s2t skin':>9s} {'t2s':>7s} "
+           f"{'lmk':>7s} {'folds':>6s} {'sec':>7s}")
     print(hdr)
     summary = {}
     for variant in args.variants:
@@ -612,11 +633,14 @@ def main(argv=None) -> int:
             # targets from before the whole-skin distance was recorded have none
             skin = [x["s2t_skin_mean"] for x in allr if "s2t_skin_mean" in x]
             s2t_skin = float(np.mean(skin)) if skin else float("nan")
+            # and from before stop 32 no folds
+            folds = [x["folded_faces"] for x in allr if "folded_faces" in x]
+            fold_cell = f"{np.mean(folds):6.1f}" if folds else f"{'-':>6s}"
             lmk = np.mean([x["landmark_mean"] for x in allr])
             sec = np.median([x["seconds"] for x in allr])
             fmt = lambda c: f"{c[0]:.3f} +- {c[1]:.3f}" if c else "-"  # noqa: E731
             print(f"{variant:8s} {LABELS[method]:20s} {fmt(cells.get(False)):>16s} {fmt(cells.get(True)):>16s} "
-                  f"{s2t:7.3f} {s2t_skin:9.3f} {t2s:7.3f} {lmk:7.2f} {sec:7.0f}")
+                  f"{s2t:7.3f} {s2t_skin:9.3f} {t2s:7.3f} {lmk:7.2f} {fold_cell} {sec:7.0f}")
             summary[f"{variant}/{method}"] = {
                 "neutral_mean_mm": cells.get(False, (np.nan,))[0], "expression_mean_mm": cells.get(True, (np.nan,))[0],
                 "neutral_std_mm": cells.get(False, (0, np.nan))[1], "expression_std_mm": cells.get(True, (0, np.nan))[1],
@@ -624,6 +648,7 @@ def main(argv=None) -> int:
                 "corr_face_median_mm": float(np.median([x["corr_face_median"] for x in allr])),
                 "s2t_mean_mm": s2t, "s2t_skin_mean_mm": s2t_skin, "s2t_skin_n_targets": len(skin),
                 "t2s_mean_mm": t2s, "landmark_mean_mm": lmk, "median_seconds": sec,
+                "folded_faces_mean": float(np.mean(folds)) if folds else float("nan"), "folded_faces_n_targets": len(folds),
             }
             rows.append(summary[f"{variant}/{method}"])
     for variant in args.variants:

@@ -383,3 +383,33 @@ def test_benchmark_table_reports_the_steps_its_targets_were_registered_with():
     assert bench.steps_run(done + [{"methods": {"sr": {"steps": 10000}}}]) == "2000, 10000"
     assert bench.steps_run(done + [{"methods": {"sr": {}}}]) == "2000 (1 of 3 targets do not say)"
     assert bench.steps_run([{"methods": {"sr": {}}}, {"methods": {"nricp": {}}}]) == "not recorded"
+
+
+def test_benchmark_counts_the_folds_a_registration_leaves_without_ground_truth(template):
+    """The benchmark's folded_skin_faces: none on the template itself, scaled, moved and turned half round
+    as a scan may have it (the count is taken in the frame of a similarity onto the template); a vertex
+    carried over its neighbour folds some of its own faces and no others; evaluate() records the count
+    with every method's metrics."""
+    from types import SimpleNamespace
+
+    from scipy.spatial.transform import Rotation
+
+    bench = _benchmark()
+    n = template.n_skin_vertices
+    rest = template.vertices[:n].astype(np.float64)
+    turn = Rotation.from_euler("xyz", [20, 150, 10], degrees=True).as_matrix()
+    posed = 0.9 * rest @ turn.T + np.array([0.1, -0.2, 0.3])
+    assert not bench.folded_skin_faces(template, posed).any()
+    F = template.faces[template.skin_faces]
+    nose = int(np.argmin(np.linalg.norm(rest - template.landmark_points(template.vertices, "478")[1], axis=1)))
+    ring = F[(F == nose).any(1)]
+    other = int(ring[ring != nose][0])
+    bad = posed.copy()
+    bad[nose] = 2 * posed[other] - posed[nose]  # the nose-tip vertex carried over a neighbour
+    folded = bench.folded_skin_faces(template, bad)
+    assert 1 <= folded.sum() <= len(ring), folded.sum()
+    assert np.isin(np.nonzero(folded)[0], np.nonzero((F == nose).any(1))[0]).all()  # only faces at that vertex
+    scan = SimpleNamespace(vertices=posed, faces=F, gt_vertices=posed, gt_valid=np.ones(n, bool), other_gt={})
+    m = bench.evaluate(template, bad, scan, None, None)
+    assert m["folded_faces"] == m["folded_faces_face"] == folded.sum()  # the nose is in the scored face region
+    assert bench.evaluate(template, posed, scan, None, None)["folded_faces"] == 0
