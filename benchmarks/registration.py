@@ -486,6 +486,15 @@ def _run_target(template, ict, idx, variant, expression, args, name: str, out: P
                 if d in args.methods:
                     result["methods"][d] = _derived(d, template, R, tgt, m, _icp_landmarks(template, args, P),
                                                     args.refine_landmark_weight, _icp_groups(args), args.refine_prior)
+    # a cached SR result, this target being completed for another method, still gives the derived methods asked
+    # for (until stop 32 they were left out then, and the target written as finished without them)
+    late = [d for d in DERIVED if d in args.methods and d not in result["methods"] and "sr" in result["methods"]]
+    if late and out.with_name(f"{name}_sr.npy").is_file():
+        R = np.load(out.with_name(f"{name}_sr.npy")).astype(np.float64)
+        for d in late:
+            result["methods"][d] = _derived(d, template, R, tgt, result["methods"]["sr"], _icp_landmarks(template, args, P),
+                                            args.refine_landmark_weight, _icp_groups(args), args.refine_prior)
+            print(f"  {name} {d:10s} corr(face) {result['methods'][d]['corr_face_mean']:.3f} mm", flush=True)
     _write_json(out, result)
     return result
 

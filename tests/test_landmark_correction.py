@@ -413,3 +413,44 @@ def test_benchmark_counts_the_folds_a_registration_leaves_without_ground_truth(t
     m = bench.evaluate(template, bad, scan, None, None)
     assert m["folded_faces"] == m["folded_faces_face"] == folded.sum()  # the nose is in the scored face region
     assert bench.evaluate(template, posed, scan, None, None)["folded_faces"] == 0
+
+
+def test_benchmark_derives_the_icp_from_a_cached_sr_result_when_it_completes_another_method(template, tmp_path,
+                                                                                            monkeypatch):
+    """A cached target whose SR result is kept but whose NR-ICP and SR + ICP refine are both missing (e.g.
+    removed to rerun them) gets NR-ICP computed and SR + ICP refine derived from the saved SR vertices; until
+    stop 32 the derived method was left out and the target written as finished without it."""
+    import argparse
+    import json
+    from types import SimpleNamespace
+
+    bench = _benchmark()
+    n = template.n_skin_vertices
+    P = np.zeros((478, 3))
+    monkeypatch.setattr(bench, "_target", lambda *a: SimpleNamespace(vertices=np.zeros((3, 3)), faces=np.zeros((1, 3), int), info={}))
+    monkeypatch.setattr(bench, "_scan_landmarks", lambda *a: (P, {}, np.zeros(478, int), np.zeros((478, 3))))
+    monkeypatch.setattr(bench, "gt_landmarks", lambda *a: P)
+    monkeypatch.setattr(bench, "_icp_landmarks", lambda *a: None)
+    monkeypatch.setattr(bench.baselines, "nricp", lambda kind, V, *a: V + 1.0)
+    monkeypatch.setattr(bench, "evaluate", lambda template, R, *a: {"corr_face_mean": float(R.mean()), "s2t_mean": 0.0})
+    derived = {}
+
+    def fake_derived(method, template, R, tgt, sr, *a):
+        derived[method] = R.copy()
+        return {"corr_face_mean": 0.5}
+
+    monkeypatch.setattr(bench, "_derived", fake_derived)
+    R_sr = np.random.default_rng(0).normal(size=(n, 3))
+    np.save(tmp_path / "clean_neutral_00_sr.npy", R_sr.astype(np.float32))
+    cached = {"name": "clean_neutral_00", "landmarks": {"correction": {"applied": True, "why": "applied"}},
+              "methods": {"sr": {"corr_face_mean": 2.0}}}
+    (tmp_path / "clean_neutral_00.json").write_text(json.dumps(cached))
+    args = argparse.Namespace(drop_landmarks=[], methods=["sr", "nricp", "sr_refine"], collect_only=False,
+                              refine_landmark_groups=None, refine_landmark_robust=None, refine_prior="rigid",
+                              landmarks="auto", no_landmark_correction=False, template_landmarks="facemesh",
+                              refine_landmark_weight=10.0)
+    r = bench.run_target(template, None, 0, "clean", False, args, tmp_path)
+    assert set(r["methods"]) == {"sr", "nricp", "sr_refine"}, r["methods"].keys()
+    assert np.allclose(derived["sr_refine"], R_sr.astype(np.float32))  # from the saved SR vertices
+    assert r["methods"]["sr"] == {"corr_face_mean": 2.0}  # the cached SR result kept, not rerun
+    assert json.loads((tmp_path / "clean_neutral_00.json").read_text())["methods"].keys() == r["methods"].keys()
