@@ -85,10 +85,14 @@ def _correspondence(template, R, gt_vertices, gt_valid):
     return np.linalg.norm(R - gt_vertices[:n], axis=1) * 1e3, face, outer
 
 
+def face_region_mask(template) -> np.ndarray:
+    """(F_skin,) bool: the template skin's faces in the scored face region (FACE_PARTS)."""
+    return np.isin(template.face_part[template.skin_faces], [template.part_id(p) for p in FACE_PARTS])
+
+
 def face_region_faces(template) -> np.ndarray:
     """The template skin's faces in the scored face region (FACE_PARTS)."""
-    skin_F = template.faces[template.skin_faces]
-    return skin_F[np.isin(template.face_part[template.skin_faces], [template.part_id(p) for p in FACE_PARTS])]
+    return template.faces[template.skin_faces][face_region_mask(template)]
 
 
 def near_face_region(template, tgt, points) -> np.ndarray:
@@ -119,7 +123,7 @@ def evaluate(template, R, tgt, lm_scan_gt, P_scan) -> dict:
     err, face, outer = _correspondence(template, R, tgt.gt_vertices, tgt.gt_valid)
     skin_F = template.faces[template.skin_faces]
     folded = folded_skin_faces(template, R)
-    in_face = np.isin(template.face_part[template.skin_faces], [template.part_id(p) for p in FACE_PARTS])
+    in_face = face_region_mask(template)
     d_t2s = SurfaceProjector(tgt.vertices, tgt.faces).project(R[face])[3] * 1e3
     rng = np.random.default_rng(0)
     sample = tgt.vertices[rng.choice(len(tgt.vertices), size=min(20000, len(tgt.vertices)), replace=False)]
@@ -457,6 +461,7 @@ def _run_target(template, ict, idx, variant, expression, args, name: str, out: P
     Pm = np.where(ok[:, None], P, np.nan)
     if done is not None:
         result["methods"] = dict(done["methods"])
+    R_sr = None  # this run's SR result, when it computes one
     for method in args.methods:
         if method in DERIVED or method in result["methods"]:
             continue  # derived from sr below, or already computed
@@ -482,17 +487,17 @@ def _run_target(template, ict, idx, variant, expression, args, name: str, out: P
         print(f"  {name} {method:10s} corr(face) {m['corr_face_mean']:.3f} mm  s2t {m['s2t_mean']:.3f} mm  "
               f"{dt:.0f} s", flush=True)
         if method == "sr":
-            for d in DERIVED:
-                if d in args.methods:
-                    result["methods"][d] = _derived(d, template, R, tgt, m, _icp_landmarks(template, args, P),
-                                                    args.refine_landmark_weight, _icp_groups(args), args.refine_prior)
-    # a cached SR result, this target being completed for another method, still gives the derived methods asked
-    # for (until stop 32 they were left out then, and the target written as finished without them)
-    late = [d for d in DERIVED if d in args.methods and d not in result["methods"] and "sr" in result["methods"]]
-    if late and out.with_name(f"{name}_sr.npy").is_file():
-        R = np.load(out.with_name(f"{name}_sr.npy")).astype(np.float64)
-        for d in late:
-            result["methods"][d] = _derived(d, template, R, tgt, result["methods"]["sr"], _icp_landmarks(template, args, P),
+            R_sr = R
+    # the derived methods asked for: all of them from a new SR result; those missing from a cached one's saved
+    # vertices, this target being completed for another method (until stop 32 they were left out then, and the
+    # target written as finished without them)
+    derive = [d for d in DERIVED if d in args.methods and (R_sr is not None or d not in result["methods"])]
+    if derive and R_sr is None and "sr" in result["methods"] and out.with_name(f"{name}_sr.npy").is_file():
+        R_sr = np.load(out.with_name(f"{name}_sr.npy")).astype(np.float64)
+    if derive and R_sr is not None:
+        marks = _icp_landmarks(template, args, P)
+        for d in derive:
+            result["methods"][d] = _derived(d, template, R_sr, tgt, result["methods"]["sr"], marks,
                                             args.refine_landmark_weight, _icp_groups(args), args.refine_prior)
             print(f"  {name} {d:10s} corr(face) {result['methods'][d]['corr_face_mean']:.3f} mm", flush=True)
     _write_json(out, result)

@@ -127,7 +127,7 @@ def nricp_deform(template, proj, x: np.ndarray, ids: np.ndarray, *, iterations: 
     else:
         raise InputError(f"prior must be one of {PRIORS}, got {prior!r}")
     N = len(z0)  # unknowns: the skin's n vertices first, then any the prior adds
-    prior_rhs = Q @ z0  # the prior's linear term: it is least at z0
+    prior_rhs = Q @ z0 if pull is None else None  # the prior's linear term: it is least at z0 (rigid: each round)
     if point_weight is not None:
         try:
             ok = not isinstance(point_weight, bool) and np.isfinite(float(point_weight)) and float(point_weight) >= 0
