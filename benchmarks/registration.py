@@ -9,7 +9,9 @@ sparse random mix of MakeHuman's expression units (``--kinds``; stop 15 and befo
 only), cut and re-tessellated the same way, the holes placed from the ground truth of the
 template's chin and ears) have no exact correspondence: their ground truth is the committed template -> hm08 map
 (built by this registration, refined by the Laplacian-prior ICP, so it favours SR and priors like that one), and
-every method is also scored against the older NR-ICP map (``corr_face_mean_vs_nricp_map``, which favours NR-ICP).
+every method is also scored against the older NR-ICP map (``corr_face_mean_vs_nricp_map``, which favours NR-ICP),
+and against a map of its own, free of any other method's choices (since stop 33, :func:`own_map_scores`: each
+method also registers hm08's base mesh, and MakeHuman's modifiers carry that result onto every target).
 The registered skin's folded or collapsed faces (``folded_faces``, the table's "folds") need no ground truth.
 All methods get the same automatic landmarks (16 views, FaceMesh, triangulation, surface refinement).
 
@@ -59,7 +61,10 @@ from sphear_core.template.template import load_template  # noqa: E402
 
 FACE_PARTS = ("face", "lips", "ear_left", "ear_right")
 # ICT-FaceKit targets (exact ground truth), then MakeHuman mixes (ground truth through a map)
-VARIANTS = ("clean", "noise", "holes", "mh_clean", "mh_noise", "mh_holes")  # appended: a variant's seeds are its index
+VARIANTS = ("clean", "noise", "holes", "mh_clean", "mh_noise", "mh_holes", "mh_base")  # appended: a variant's seeds
+# are its index. mh_base is no variant of targets: hm08's base mesh itself, registered by every method once a run has
+# MakeHuman targets, so that each method's result there gives it a map of its own (own_map_scores)
+MH_BASE = "mh_base"
 METHODS = ("sr", "sr_proj", "sr_refine", "procrustes", "nricp", "dt", "gt_refine")
 LABELS = {"sr": "SR (ours)", "sr_proj": "SR + projection", "sr_refine": "SR + ICP refine", "procrustes": "Procrustes",
           "nricp": "NR-ICP (amberg)", "dt": "DT-style (sumner)", "gt_refine": "ICP from the truth"}
@@ -243,7 +248,8 @@ def run_target(template, ict, idx, variant, expression, args, cache: Path) -> di
                 marks = _icp_landmarks(template, args, P)
             for m in add:
                 done["methods"][m] = _derived(m, template, R, tgt, done["methods"]["sr"], marks,
-                                              args.refine_landmark_weight, _icp_groups(args), args.refine_prior)
+                                              args.refine_landmark_weight, _icp_groups(args), args.refine_prior,
+                                              save=cache / f"{name}_{m}.npy")
                 print(f"  {name} {m:10s} corr(face) {done['methods'][m]['corr_face_mean']:.3f} mm", flush=True)
             _write_json(out, done)
             return done
@@ -290,11 +296,78 @@ def _makehuman(template):
 
 def _target(template, ict, idx, variant, expression, name):
     rng = np.random.default_rng(_seed(idx, variant, expression))
+    if variant == MH_BASE:
+        return mh_base_target(template, name)
     if variant.startswith("mh_"):
         mh, blender, sr_map, nricp_map = _makehuman(template)
         return make_mh_target(mh, template, sr_map, rng, name=name, variant=variant[3:], blender=blender,
                               other_maps={"nricp_map": nricp_map}, expression=expression)
     return make_target(ict, template, rng, name=name, expression=expression, variant=variant)
+
+
+def mh_base_target(template, name: str = f"{MH_BASE}_neutral_00"):
+    """hm08's base mesh as a clean MakeHuman target (cut, closed, re-tessellated at 2 mm as the others; its ground
+    truth the committed map on hm08 itself)."""
+    from sphear_core.registration.source_maps import map_points, mh_scan
+    from sphear_core.registration.synthetic import Target, retessellate
+
+    mh, _, sr_map, _ = _makehuman(template)
+    U, G = retessellate(*mh_scan(mh, template), 2.0e-3)
+    gt = map_points(sr_map.triangle, sr_map.bary, mh.vertices.astype(np.float64), mh.triangles)
+    return Target(name, U, G, gt, sr_map.mapped.copy(), {"source": "makehuman_hm08", "base": True,
+                                                          "variant": "clean", "edge_m": 2.0e-3})
+
+
+def own_map_scores(template, results, cache: Path, methods) -> tuple[dict, dict]:
+    """MakeHuman correspondence error without the committed template -> hm08 map: ``({variant: {method: {target:
+    face mean mm}}}, {method: (V_skin,) per-vertex error mm, mean over the targets, NaN where the committed map has
+    no vertex})``.
+
+    The committed map, which gives the MakeHuman targets their ground truth, is itself a registration (SR and a
+    Laplacian-prior ICP, ``source_maps.build_maps``), so its own prior's choices count as every other method's
+    error. Here each method is scored against itself instead: its result on hm08's base mesh (the ``mh_base``
+    target), at its closest points on hm08, is a map of its own, and MakeHuman's modifiers, which keep hm08's
+    topology, carry it exactly onto each target's head (``synthetic.mh_head``). A method that places the template
+    on every head the way MakeHuman's modifiers move hm08 scores 0, whatever it does on the base. The face
+    vertices the committed map covers are scored, as in the main table. Needs the methods' saved vertices
+    (``{target}_{method}.npy``; the derived methods' since stop 33)."""
+    from sphear_core.registration.source_maps import map_points
+    from sphear_core.registration.synthetic import mh_head
+
+    mh, blender, sr_map, _ = _makehuman(template)
+    body = np.flatnonzero(mh.triangle_group == mh.group_names.index("body"))
+    proj = SurfaceProjector(mh.vertices.astype(np.float64), mh.triangles[body])
+    n = template.n_skin_vertices
+    maps = {}
+    for method in methods:
+        f = cache / f"{MH_BASE}_neutral_00_{method}.npy"
+        if method not in ORACLES and f.is_file():
+            _, tri, bary, _ = proj.project(np.load(f).astype(np.float64)[:n])
+            maps[method] = (body[tri], bary)
+    if not maps:
+        return {}, {}
+    keep = sr_map.mapped[:n] & np.isin(template.vertex_part[:n], [template.part_id(p) for p in FACE_PARTS])
+    scores: dict = {}
+    sums = {m: np.zeros(n) for m in maps}
+    for r in results:
+        if not r["variant"].startswith("mh_") or r["variant"] == MH_BASE:
+            continue
+        idx = int(r["name"].rsplit("_", 1)[1])
+        V = None
+        for method, (tri, bary) in maps.items():
+            f = cache / f"{r['name']}_{method}.npy"
+            if not f.is_file():
+                continue
+            if V is None:  # the target's head in hm08's topology, drawn as make_mh_target drew it
+                V = mh_head(blender, np.random.default_rng(_seed(idx, r["variant"], r["expression"])),
+                            r["expression"])[0].astype(np.float64)
+            err = np.linalg.norm(np.load(f).astype(np.float64)[:n] - map_points(tri, bary, V, mh.triangles), axis=1)
+            scores.setdefault(r["variant"], {}).setdefault(method, {})[r["name"]] = float(err[keep].mean() * 1e3)
+            sums[method] += err * 1e3
+    counts = {m: sum(len(v.get(m, {})) for v in scores.values()) for m in maps}
+    # painted wherever the committed map has a vertex (the crown and neck too), scored on the face
+    per_vertex = {m: np.where(sr_map.mapped[:n], sums[m] / counts[m], np.nan) for m in maps if counts[m]}
+    return scores, per_vertex
 
 
 def refine_sr(template, R_sr, tgt, *, cover: bool = True, cover_points: int | None = None, landmarks=None,
@@ -331,12 +404,14 @@ def icp_start(method: str, R_sr: np.ndarray, tgt) -> np.ndarray:
 
 
 def _derived(method: str, template, R_sr, tgt, sr_metrics: dict, landmarks=None,
-             landmark_weight: float | None = None, groups: dict | None = None, prior: str = REFINE_PRIOR) -> dict:
+             landmark_weight: float | None = None, groups: dict | None = None, prior: str = REFINE_PRIOR,
+             save: Path | None = None) -> dict:
     """Metrics of the SR result projected onto the scan, as register(project="scan") does it
     (sr_proj), or refined by non-rigid ICP (:func:`refine_sr`, with the landmark pairs ``landmarks``
     at ``landmark_weight``, made from the landmark ``groups`` (:func:`_icp_groups`), which are recorded
     with the result, as is its smoothness ``prior``) and then projected, as register() does it by default
-    (sr_refine); gt_refine is the same ICP started from the ground truth (:func:`icp_start`)."""
+    (sr_refine); gt_refine is the same ICP started from the ground truth (:func:`icp_start`). ``save``: where the
+    result's vertices go (float32 .npy), as every other method's do, for re-evaluation (own_map_scores)."""
     from sphear_core.registration.pipeline import project_registration
 
     t0 = time.time()
@@ -346,6 +421,8 @@ def _derived(method: str, template, R_sr, tgt, sr_metrics: dict, landmarks=None,
         R_sr = refine_sr(template, icp_start(method, R_sr, tgt), tgt, landmarks=landmarks, landmark_weight=weight,
                          prior=prior)
     R, rep = project_registration(template, R_sr, tgt.vertices, tgt.faces)
+    if save is not None:
+        np.save(save, np.asarray(R, np.float32))
     m = evaluate(template, R, tgt, None, None)
     for k in ("landmark_mean", "landmark_median", "landmark_per_point_mm"):
         m[k] = sr_metrics[k]  # the same landmarks
@@ -498,7 +575,8 @@ def _run_target(template, ict, idx, variant, expression, args, name: str, out: P
         marks = _icp_landmarks(template, args, P)
         for d in derive:
             result["methods"][d] = _derived(d, template, R_sr, tgt, result["methods"]["sr"], marks,
-                                            args.refine_landmark_weight, _icp_groups(args), args.refine_prior)
+                                            args.refine_landmark_weight, _icp_groups(args), args.refine_prior,
+                                            save=out.with_name(f"{name}_{d}.npy"))
             print(f"  {name} {d:10s} corr(face) {result['methods'][d]['corr_face_mean']:.3f} mm", flush=True)
     _write_json(out, result)
     return result
@@ -512,15 +590,21 @@ def heatmap(template, results, method: str, path: Path, vmax: float | None = Non
     """Mean per-vertex correspondence error of ``method`` over all targets, painted on the template
     (blue 0 mm, green at half ``vmax``, red >= ``vmax`` mm, default :data:`VMAX_MM`; grey where there
     is no ground truth)."""
-    from sphear_core.io.png import write_png
-    from sphear_core.render import contact_sheet, look_at, shade
-
     errs = np.stack([np.array(r["methods"][method]["per_vertex_error_mm"], np.float64)
                      for r in results if method in r["methods"]])
     errs[errs < 0] = np.nan  # vertices without ground truth (sockets, neck cap, holes)
     with warnings.catch_warnings():  # vertices without ground truth in every target: NaN, no warning
         warnings.simplefilter("ignore", RuntimeWarning)
         e = np.nanmean(errs, axis=0)
+    return paint_errors(template, e, path, vmax)
+
+
+def paint_errors(template, e: np.ndarray, path: Path, vmax: float | None = None) -> float:
+    """Paint per-vertex errors ``e`` (mm, NaN = grey) on the template skin, front, 45 and 90 degrees, with the
+    colour bar (blue 0, green at half ``vmax``, red >= ``vmax``); returns their mean."""
+    from sphear_core.io.png import write_png
+    from sphear_core.render import contact_sheet, look_at, shade
+
     n = len(e)
     F = template.faces[template.skin_faces]
     V = template.vertices[:n].astype(np.float64)
@@ -546,7 +630,8 @@ def heatmap(template, results, method: str, path: Path, vmax: float | None = Non
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, default=5, help="targets per variant and expression state (neutral/expr)")
-    ap.add_argument("--variants", nargs="+", default=["clean", "noise", "holes"], choices=VARIANTS,
+    ap.add_argument("--variants", nargs="+", default=["clean", "noise", "holes"],
+                    choices=[v for v in VARIANTS if v != MH_BASE],
                     help="ICT-FaceKit clean / noise / holes; MakeHuman mh_clean / mh_noise / mh_holes")
     ap.add_argument("--kinds", default="both", choices=("both", "neutral", "expr"),
                     help="neutral targets, targets with a random expression, or both (default)")
@@ -610,6 +695,9 @@ def main(argv=None) -> int:
     if bad:
         ap.error(f"unknown landmark groups {bad}; the template has {sorted(template.landmark_groups)}")
     results = []
+    mh_asked = any(v.startswith("mh_") for v in args.variants)
+    if mh_asked:  # each method's own map (own_map_scores); another process may be computing it (None)
+        run_target(template, ict, 0, MH_BASE, False, args, cache)
     # index-major order: a run stopped early (or several processes sharing the cache) leaves every
     # variant with about the same number of finished targets
     for i in range(args.start, args.start + args.n):
@@ -693,6 +781,23 @@ def main(argv=None) -> int:
             summary[f"{variant}/vs_nricp_map"] = cells
             print(f"{variant}, ground truth = the older NR-ICP map instead (face correspondence, mm): "
                   + "; ".join(f"{LABELS[m]} {c:.2f}" for m, c in cells.items()))
+    # MakeHuman: each method against its own map (its result on hm08's base, carried by MakeHuman's modifiers)
+    own, own_per_vertex = own_map_scores(template, results, cache, args.methods) if mh_asked else ({}, {})
+    for method in ("sr", "sr_refine", "nricp"):  # where MakeHuman's modifiers and each method's own map part
+        if method in own_per_vertex:
+            summary[f"heatmap_mh_own_map_{method}_mean_mm"] = paint_errors(
+                template, own_per_vertex[method], out / f"heatmap_mh_own_map_{method}.png", args.heatmap_vmax)
+    if mh_asked and not own:
+        print(f"MakeHuman, each method against its own map: {MH_BASE} is not finished (another process, or rerun)")
+    for variant, per in own.items():
+        common = set.intersection(*(set(v) for v in per.values()))
+        cells = {m: float(np.mean([per[m][t] for t in common])) for m in per} if common else {}
+        summary[f"{variant}/vs_own_map"] = {"n_targets": len(common), "face_mean_mm": cells, "per_target": per}
+        ratio = (f"; {LABELS['sr_refine']} / NR-ICP {cells['sr_refine'] / cells['nricp']:.2f}"
+                 if {"sr_refine", "nricp"} <= cells.keys() else "")
+        print(f"{variant}, each method against its own map (its result on hm08's base mesh carried onto the "
+              f"{len(common)} targets with all by MakeHuman's modifiers; no committed map; face, mm): "
+              + "; ".join(f"{LABELS[m]} {c:.2f}" for m, c in cells.items()) + ratio)
     # the targets that have every method (sr_proj is missing on targets run before it existed)
     paired = [r for r in results if all(m in r["methods"] for m in args.methods)]
     if paired and len(paired) < len(results):

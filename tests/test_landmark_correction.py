@@ -318,8 +318,10 @@ def test_benchmark_records_the_icp_prior_and_refuses_a_cache_made_with_another(t
     monkeypatch.setattr(bench, "evaluate", lambda *a: {})
     sr = {"landmark_mean": 1.0, "landmark_median": 1.0, "landmark_per_point_mm": [], "seconds": 1.0}
     tgt = SimpleNamespace(vertices=None, faces=None)
-    m = bench._derived("sr_refine", None, np.zeros((4, 3)), tgt, sr, None, 10.0, None, "rigid")
+    R = np.arange(12.0).reshape(4, 3)
+    m = bench._derived("sr_refine", None, R, tgt, sr, None, 10.0, None, "rigid", save=tmp_path / "r.npy")
     assert seen["prior"] == "rigid" and m["refine_prior"] == "rigid"
+    assert np.array_equal(np.load(tmp_path / "r.npy"), R)  # its vertices saved, as every method's are
 
     args = argparse.Namespace(drop_landmarks=[], methods=["sr", "sr_refine"], collect_only=True,
                               refine_landmark_groups=None, refine_landmark_robust=None, refine_prior="rigid")
@@ -435,7 +437,7 @@ def test_benchmark_derives_the_icp_from_a_cached_sr_result_when_it_completes_ano
     monkeypatch.setattr(bench, "evaluate", lambda template, R, *a: {"corr_face_mean": float(R.mean()), "s2t_mean": 0.0})
     derived = {}
 
-    def fake_derived(method, template, R, tgt, sr, *a):
+    def fake_derived(method, template, R, tgt, sr, *a, **kw):
         derived[method] = R.copy()
         return {"corr_face_mean": 0.5}
 
@@ -454,3 +456,61 @@ def test_benchmark_derives_the_icp_from_a_cached_sr_result_when_it_completes_ano
     assert np.allclose(derived["sr_refine"], R_sr.astype(np.float32))  # from the saved SR vertices
     assert r["methods"]["sr"] == {"corr_face_mean": 2.0}  # the cached SR result kept, not rerun
     assert json.loads((tmp_path / "clean_neutral_00.json").read_text())["methods"].keys() == r["methods"].keys()
+
+
+def test_benchmark_scores_makehuman_against_each_methods_own_map(template, shared_data, tmp_path):
+    """own_map_scores: each method's result on hm08's base mesh is its own map, carried onto a MakeHuman target
+    by the target's modifiers. A method that places the template on both as the committed map does scores 0, and
+    so does one that consistently places it elsewhere, which the committed map's ground truth counts as error; a
+    target result moved off its own map by 2 mm scores 2 mm; an inconsistent one scores what it slid. ICT targets
+    and methods without saved vertices are left out. The base target is hm08's own head, cut and closed, with
+    the committed map as its ground truth on the scan."""
+    from sphear_core.geometry.cli import DEFAULT_MH_MAP
+    from sphear_core.geometry.data import SourceMap
+    from sphear_core.geometry.makehuman import MakeHumanBlender
+    from sphear_core.ops.proximity import ExactSurfaceProjector
+    from sphear_core.registration.source_maps import map_points
+    from sphear_core.registration.synthetic import mh_head
+    from sphear_core.template.sources import load_makehuman
+
+    bench = _benchmark()
+    mh = load_makehuman(shared_data)
+    blender = MakeHumanBlender(mh)
+    m = SourceMap.load(DEFAULT_MH_MAP, template.hash)
+    bench._MH[template.hash] = (mh, blender, m, None)  # the older NR-ICP map is not needed here
+    n = template.n_skin_vertices
+    rolled = SourceMap(m.triangle, m.bary[:, [1, 2, 0]], "rolled")  # another place on each of the map's triangles
+    V0 = mh.vertices.astype(np.float64)
+    name = "mh_clean_expr_03"
+    V = mh_head(blender, np.random.default_rng(bench._seed(3, "mh_clean", True)), True)[0].astype(np.float64)
+
+    def on(mp, X):
+        return map_points(mp.triangle, mp.bary, X, mh.triangles)[:n]
+
+    def put(method, base, target):
+        np.save(tmp_path / f"{bench.MH_BASE}_neutral_00_{method}.npy", np.nan_to_num(base).astype(np.float32))
+        np.save(tmp_path / f"{name}_{method}.npy", np.nan_to_num(target).astype(np.float32))
+
+    put("sr", on(m, V0), on(m, V))
+    put("nricp", on(rolled, V0), on(rolled, V))
+    put("dt", on(m, V0), on(m, V) + np.array([0.0, 2e-3, 0.0]))
+    put("procrustes", on(m, V0), on(rolled, V))
+    results = [{"name": name, "variant": "mh_clean", "expression": True},
+               {"name": "clean_neutral_00", "variant": "clean", "expression": False}]
+    scores, per_vertex = bench.own_map_scores(template, results, tmp_path,
+                                              ["sr", "nricp", "dt", "procrustes", "sr_refine"])
+    assert set(scores) == {"mh_clean"} and set(scores["mh_clean"]) == {"sr", "nricp", "dt", "procrustes"}
+    assert set(per_vertex) == {"sr", "nricp", "dt", "procrustes"}
+    assert np.allclose(per_vertex["dt"][m.mapped[:n]], 2.0, atol=0.01) and np.isnan(per_vertex["dt"][~m.mapped[:n]]).all()
+    s = {k: v[name] for k, v in scores["mh_clean"].items()}
+    assert s["sr"] < 0.01 and s["nricp"] < 0.01, s
+    assert abs(s["dt"] - 2.0) < 0.01, s
+    face = m.mapped[:n] & np.isin(template.vertex_part[:n], [template.part_id(p) for p in bench.FACE_PARTS])
+    slid = np.linalg.norm(on(rolled, V) - on(m, V), axis=1)[face].mean() * 1e3
+    assert slid > 0.3 and abs(s["procrustes"] - slid) < 0.01, (s, slid)
+
+    base = bench.mh_base_target(template)
+    assert base.name == f"{bench.MH_BASE}_neutral_00" and np.array_equal(base.gt_valid, m.mapped)
+    d = ExactSurfaceProjector(base.vertices, base.faces).project(base.gt_vertices[base.gt_valid])[3]
+    assert np.median(d) < 2e-4, np.median(d)
+    assert bench._target(template, None, 0, bench.MH_BASE, False, base.name).vertices.shape == base.vertices.shape

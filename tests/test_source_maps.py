@@ -122,6 +122,12 @@ def test_makehuman_benchmark_target_has_its_ground_truth_on_the_scan(template, m
     # not hm08's default head: the mix moved the face
     base = map_points(m.triangle, m.bary, np.asarray(mh.vertices, np.float64), mh.triangles)[t.gt_valid]
     assert np.linalg.norm(gt - base, axis=1).mean() > 2e-3
+    # the head in hm08's topology comes from the same first draws (the benchmark's own-map scores rely on it)
+    from sphear_core.geometry.makehuman import MakeHumanBlender
+    from sphear_core.registration.synthetic import mh_head
+
+    V = mh_head(MakeHumanBlender(mh), np.random.default_rng(3))[0].astype(np.float64)
+    assert np.allclose(map_points(m.triangle, m.bary, V, mh.triangles)[t.gt_valid], gt)
     half_gt, half_valid = t.other_gt["half"]
     assert np.array_equal(half_valid, other.mapped) and np.allclose(half_gt[half_valid], t.gt_vertices[half_valid])
     noisy = make_mh_target(mh, template, m, np.random.default_rng(3), name="mh", variant="noise")
@@ -146,6 +152,8 @@ def test_makehuman_benchmark_target_has_its_ground_truth_on_the_scan(template, m
     # and the back of the head not; the ground truth stays on the scan
     expr = make_mh_target(mh, template, m, np.random.default_rng(3), name="mh", expression=True)
     assert expr.info["macro"] == t.info["macro"] and len(expr.info["expression"]) == 3
+    V = mh_head(MakeHumanBlender(mh), np.random.default_rng(3), expression=True)[0].astype(np.float64)
+    assert np.allclose(map_points(m.triangle, m.bary, V, mh.triangles)[expr.gt_valid], expr.gt_vertices[expr.gt_valid])
     assert t.info["expression"] == {}
     moved = np.linalg.norm(expr.gt_vertices - t.gt_vertices, axis=1)
     lips = np.intersect1d(template.part_vertices("lips"), np.nonzero(t.gt_valid)[0])

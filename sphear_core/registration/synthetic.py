@@ -122,6 +122,18 @@ def make_target(ict, template, rng: np.random.Generator, *, name: str, expressio
     return Target(name, U.astype(np.float64), G, gt, valid, info)
 
 
+def mh_head(blender, rng: np.random.Generator, expression: bool = False):
+    """(V (V_hm08, 3), identity, expression {unit: w}): the hm08 mesh of a random MakeHuman head, the first
+    draws :func:`make_mh_target` takes from ``rng`` (the identity, then with ``expression`` the
+    expression), so the same generator state gives a target's head in hm08's own topology."""
+    ident = blender.sample_identity(rng)
+    weights = blender.identity_weights(ident)
+    expr = random_mh_expression(rng, blender.expression_units) if expression else {}
+    for n, v in blender.expression_weights(ident.macro, expr).items():
+        weights[n] = weights.get(n, 0.0) + v
+    return blender.vertices(weights), ident, expr
+
+
 def make_mh_target(mh, template, source_map, rng: np.random.Generator, *, name: str, variant: str = "clean",
                    edge: float = 2.0e-3, noise_m: float = 0.2e-3, blender=None, other_maps=None,
                    expression: bool = False) -> Target:
@@ -147,12 +159,7 @@ def make_mh_target(mh, template, source_map, rng: np.random.Generator, *, name: 
     if variant not in ("clean", "noise", "holes"):
         raise ValueError(f"MakeHuman targets come clean, with noise or with holes, not {variant!r}")
     blender = blender or MakeHumanBlender(mh)
-    ident = blender.sample_identity(rng)
-    weights = blender.identity_weights(ident)
-    expr = random_mh_expression(rng, blender.expression_units) if expression else {}
-    for n, v in blender.expression_weights(ident.macro, expr).items():
-        weights[n] = weights.get(n, 0.0) + v
-    V_mh = blender.vertices(weights)
+    V_mh, ident, expr = mh_head(blender, rng, expression)
     Vc, Fc = mh_scan(replace(mh, vertices=V_mh.astype(np.float32)), template)
     U, G = retessellate(Vc, Fc, edge)
     info = {"source": "makehuman_hm08", "macro": vars(ident.macro), "details": ident.details, "expression": expr,
