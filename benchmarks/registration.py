@@ -599,9 +599,25 @@ def heatmap(template, results, method: str, path: Path, vmax: float | None = Non
     return paint_errors(template, e, path, vmax)
 
 
+def label_bar(row: np.ndarray, vmax: float) -> np.ndarray:
+    """The colour bar's scale, drawn on ``row`` (H >= 17): 0 at its left end, ``vmax`` / 2 mid-way, ">= vmax mm"
+    at its right end."""
+    from sphear_core.render import draw_text, text_width
+
+    W = row.shape[1]
+    def mm(v):
+        return f"{v:.3f}".rstrip("0").rstrip(".")
+
+    labels = ((0.0, "0"), (0.5, mm(vmax / 2)), (1.0, f">={mm(vmax)} mm"))
+    for at, text in labels:
+        w = text_width(text, 3)
+        row = draw_text(row, text, int(np.clip(at * W - w / 2, 2, W - w - 2)), 2, scale=3)
+    return row
+
+
 def paint_errors(template, e: np.ndarray, path: Path, vmax: float | None = None) -> float:
     """Paint per-vertex errors ``e`` (mm, NaN = grey) on the template skin, front, 45 and 90 degrees, with the
-    colour bar (blue 0, green at half ``vmax``, red >= ``vmax``); returns their mean."""
+    colour bar (blue 0, green at half ``vmax``, red >= ``vmax``) and its scale in mm below it; returns their mean."""
     from sphear_core.io.png import write_png
     from sphear_core.render import contact_sheet, look_at, shade
 
@@ -622,7 +638,8 @@ def paint_errors(template, e: np.ndarray, path: Path, vmax: float | None = None)
     x = np.linspace(0, 1, bar.shape[1])
     ramp = np.stack([np.clip(1.5 * x, 0, 1), np.clip(1.5 - np.abs(3 * x - 1.5), 0, 1), np.clip(1.5 - 1.5 * x, 0, 1)], 1)
     bar[4:20, :, :3] = (ramp * 255).astype(sheet.dtype) if sheet.dtype == np.uint8 else ramp
-    img = np.concatenate([sheet, bar], 0)
+    scale = label_bar(np.full((20,) + sheet.shape[1:], 255 if sheet.dtype == np.uint8 else 1, sheet.dtype), vmax)
+    img = np.concatenate([sheet, bar, scale], 0)
     write_png(path, img)
     return float(np.nanmean(e))
 

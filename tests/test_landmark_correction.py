@@ -514,3 +514,16 @@ def test_benchmark_scores_makehuman_against_each_methods_own_map(template, share
     d = ExactSurfaceProjector(base.vertices, base.faces).project(base.gt_vertices[base.gt_valid])[3]
     assert np.median(d) < 2e-4, np.median(d)
     assert bench._target(template, None, 0, bench.MH_BASE, False, base.name).vertices.shape == base.vertices.shape
+
+
+def test_benchmark_heatmap_colour_bar_carries_its_scale():
+    """The heat-map's colour bar is labelled: 0 at its left end, half the red end mid-way, the red end at its right."""
+    from sphear_core.render import draw_text
+
+    bench = _benchmark()
+    row = bench.label_bar(np.full((20, 600, 3), 255, np.uint8), 4.0)
+    ink = (row < 128).all(axis=2).any(axis=0)
+    assert ink[:20].any() and ink[290:310].any() and ink[-80:].any() and not ink[100:250].any()
+    mid = np.flatnonzero(ink[250:350]) + 250
+    two = draw_text(np.full((20, 600, 3), 255, np.uint8), "2", int(mid.min()), 2, scale=3)
+    assert np.array_equal(row[:, 250:350], two[:, 250:350])  # "2" (mm) mid-way for a red end of 4 mm

@@ -398,3 +398,22 @@ def test_wireframe_overlay_draws_only_visible_edges():
     mask = np.pad(rasterize(V, F, cam).mask, 1)
     near = mask[1:-1, 1:-1] | mask[:-2, 1:-1] | mask[2:, 1:-1] | mask[1:-1, :-2] | mask[1:-1, 2:]
     assert not np.any((visible[..., 0] == 0) & ~near), "edges drawn off the silhouette"
+
+
+def test_draw_text_draws_each_glyph_where_asked_and_refuses_what_it_cannot_draw():
+    from sphear_core.render import draw_text, text_width
+
+    img = np.ones((20, 60, 3), np.uint8) * 255
+    out = draw_text(img, "10.5 mm", 2, 3, scale=2)
+    assert (img == 255).all()  # a copy: the input is left alone
+    ink = np.argwhere((out < 128).all(axis=2))
+    assert ink[:, 0].min() == 3 and ink[:, 0].max() == 3 + 5 * 2 - 1  # five font rows of two pixels
+    assert ink[:, 1].min() == 2 and ink[:, 1].max() == 2 + text_width("10.5 mm", 2) - 1
+    glyphs = [np.asarray(draw_text(np.ones((5, 3, 3)), d, 0, 0, scale=1))[..., 0] for d in "0123456789"]
+    assert len({g.tobytes() for g in glyphs}) == 10  # every digit its own shape
+    assert np.array_equal(draw_text(np.ones((5, 3, 3)), "8", 0, 0, scale=1)[..., 0],
+                          1 - np.array([[1, 1, 1], [1, 0, 1], [1, 1, 1], [1, 0, 1], [1, 1, 1]]))
+    edge = draw_text(img, "88", 55, 15, scale=2)  # clipped at the border, no error
+    assert (edge[15:, 55:] < 128).any() and (edge[:15] == 255).all()
+    with pytest.raises(ValueError, match="no glyph"):
+        draw_text(img, "1e-5", 0, 0)

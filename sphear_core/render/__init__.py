@@ -20,9 +20,11 @@ from sphear_core.render.shade import (
     downsample,
     draw_lines,
     draw_points,
+    draw_text,
     render_wireframe_overlay,
     shade,
     shade_fragments,
+    text_width,
 )
 
 __all__ = [
@@ -42,5 +44,7 @@ __all__ = [
     "render_wireframe_overlay",
     "draw_points",
     "draw_lines",
+    "draw_text",
+    "text_width",
     "contact_sheet",
 ]

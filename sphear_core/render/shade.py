@@ -362,3 +362,48 @@ def contact_sheet(images: Sequence[np.ndarray], n_cols: int = 4, pad: int = 4, p
         y, x = pad + r * (H + pad), pad + c * (W + pad)
         sheet[y:y + H, x:x + W] = im
     return sheet
+
+
+# A 5-row bitmap font for labels (numbers and units on plots and colour bars): each glyph is its rows, top first
+_GLYPHS = {
+    "0": ("111", "101", "101", "101", "111"), "1": ("010", "110", "010", "010", "111"),
+    "2": ("111", "001", "111", "100", "111"), "3": ("111", "001", "111", "001", "111"),
+    "4": ("101", "101", "111", "001", "001"), "5": ("111", "100", "111", "001", "111"),
+    "6": ("111", "100", "111", "101", "111"), "7": ("111", "001", "001", "001", "001"),
+    "8": ("111", "101", "111", "101", "111"), "9": ("111", "101", "111", "001", "111"),
+    ".": ("0", "0", "0", "0", "1"), "-": ("000", "000", "111", "000", "000"), " ": ("00", "00", "00", "00", "00"),
+    ">": ("100", "010", "001", "010", "100"), "=": ("000", "111", "000", "111", "000"),
+    "m": ("00000", "00000", "11110", "10101", "10101"),
+}
+
+
+def text_width(text: str, scale: int = 2) -> int:
+    """Width in pixels of ``text`` drawn by :func:`draw_text` at ``scale``."""
+    _check_text(text)
+    return sum(len(_GLYPHS[c][0]) + 1 for c in text) * scale - scale if text else 0
+
+
+def _check_text(text: str) -> None:
+    bad = sorted(set(text) - set(_GLYPHS))
+    if bad:
+        raise ValueError(f"draw_text has no glyph for {bad}; it draws {''.join(sorted(_GLYPHS))!r}")
+
+
+def draw_text(image, text: str, x: int, y: int, color=(0.0, 0.0, 0.0), scale: int = 2) -> np.ndarray:
+    """Return a copy of ``image`` with ``text`` (digits, ``. - = > m`` and space) drawn in a 5-row bitmap font,
+    its top-left corner at pixel (``x``, ``y``), each font pixel ``scale`` x ``scale`` image pixels; clipped at
+    the image's edges."""
+    _check_text(text)
+    img, col = _image_and_colors(image, color, 1)
+    s = max(int(scale), 1)
+    H, W = img.shape[:2]
+    cx = int(x)
+    for c in text:
+        rows = _GLYPHS[c]
+        for r, bits in enumerate(rows):
+            for k, b in enumerate(bits):
+                if b == "1":
+                    y0, x0 = int(y) + r * s, cx + k * s
+                    img[max(y0, 0):max(min(y0 + s, H), 0), max(x0, 0):max(min(x0 + s, W), 0), :3] = col[0]
+        cx += (len(rows[0]) + 1) * s
+    return img
