@@ -604,10 +604,10 @@ def label_bar(row: np.ndarray, vmax: float) -> np.ndarray:
     at its right end."""
     from sphear_core.render import draw_text, text_width
 
-    W = row.shape[1]
     def mm(v):
         return f"{v:.3f}".rstrip("0").rstrip(".")
 
+    W = row.shape[1]
     labels = ((0.0, "0"), (0.5, mm(vmax / 2)), (1.0, f">={mm(vmax)} mm"))
     for at, text in labels:
         w = text_width(text, 3)
@@ -626,7 +626,10 @@ def paint_errors(template, e: np.ndarray, path: Path, vmax: float | None = None)
     V = template.vertices[:n].astype(np.float64)
     vmax = VMAX_MM if vmax is None else float(vmax)
     t = np.clip(np.nan_to_num(e) / vmax, 0, 1)
-    col = np.stack([np.clip(1.5 * t, 0, 1), np.clip(1.5 - np.abs(3 * t - 1.5), 0, 1), np.clip(1.5 - 1.5 * t, 0, 1)], 1)
+    def ramp(t):  # blue 0, green 0.5, red 1
+        return np.stack([np.clip(1.5 * t, 0, 1), np.clip(1.5 - np.abs(3 * t - 1.5), 0, 1), np.clip(1.5 - 1.5 * t, 0, 1)], 1)
+
+    col = ramp(t)
     col[~np.isfinite(e)] = 0.6  # grey: no ground truth
     ims = []
     for yaw in (0.0, 45.0, 90.0):
@@ -634,12 +637,11 @@ def paint_errors(template, e: np.ndarray, path: Path, vmax: float | None = None)
         cam = look_at(0.7 * np.array([np.sin(a), 0.05, np.cos(a)]), np.zeros(3), fov_deg=26, width=360, height=360)
         ims.append(shade(V, F, cam, vertex_colors=col, supersample=2))
     sheet = contact_sheet(ims, n_cols=3)
-    bar = np.ones((24, sheet.shape[1], sheet.shape[2]), sheet.dtype)
-    x = np.linspace(0, 1, bar.shape[1])
-    ramp = np.stack([np.clip(1.5 * x, 0, 1), np.clip(1.5 - np.abs(3 * x - 1.5), 0, 1), np.clip(1.5 - 1.5 * x, 0, 1)], 1)
-    bar[4:20, :, :3] = (ramp * 255).astype(sheet.dtype) if sheet.dtype == np.uint8 else ramp
-    scale = label_bar(np.full((20,) + sheet.shape[1:], 255 if sheet.dtype == np.uint8 else 1, sheet.dtype), vmax)
-    img = np.concatenate([sheet, bar, scale], 0)
+    white = 255 if sheet.dtype == np.uint8 else 1
+    bar = np.full((44,) + sheet.shape[1:], white, sheet.dtype)  # the colour bar, then its scale under it
+    bar[4:20, :, :3] = ramp(np.linspace(0, 1, bar.shape[1])) * white
+    bar[24:] = label_bar(bar[24:], vmax)
+    img = np.concatenate([sheet, bar], 0)
     write_png(path, img)
     return float(np.nanmean(e))
 

@@ -377,33 +377,33 @@ _GLYPHS = {
 }
 
 
-def text_width(text: str, scale: int = 2) -> int:
-    """Width in pixels of ``text`` drawn by :func:`draw_text` at ``scale``."""
-    _check_text(text)
-    return sum(len(_GLYPHS[c][0]) + 1 for c in text) * scale - scale if text else 0
-
-
-def _check_text(text: str) -> None:
+def _text_mask(text: str, scale: int) -> np.ndarray:
+    """(5 scale, W) bool: ``text`` in the bitmap font, one font column between glyphs, each font pixel
+    ``scale`` x ``scale``."""
     bad = sorted(set(text) - set(_GLYPHS))
     if bad:
         raise ValueError(f"draw_text has no glyph for {bad}; it draws {''.join(sorted(_GLYPHS))!r}")
+    glyphs = [np.array([[b == "1" for b in row] for row in _GLYPHS[c]], bool) for c in text]
+    gap = np.zeros((5, 1), bool)
+    mask = np.concatenate([m for g in glyphs for m in (g, gap)][:-1], 1) if glyphs else np.zeros((5, 0), bool)
+    s = max(int(scale), 1)
+    return mask.repeat(s, 0).repeat(s, 1)
+
+
+def text_width(text: str, scale: int = 2) -> int:
+    """Width in pixels of ``text`` drawn by :func:`draw_text` at ``scale``."""
+    return _text_mask(text, scale).shape[1]
 
 
 def draw_text(image, text: str, x: int, y: int, color=(0.0, 0.0, 0.0), scale: int = 2) -> np.ndarray:
     """Return a copy of ``image`` with ``text`` (digits, ``. - = > m`` and space) drawn in a 5-row bitmap font,
     its top-left corner at pixel (``x``, ``y``), each font pixel ``scale`` x ``scale`` image pixels; clipped at
     the image's edges."""
-    _check_text(text)
+    mask = _text_mask(text, scale)
     img, col = _image_and_colors(image, color, 1)
-    s = max(int(scale), 1)
     H, W = img.shape[:2]
-    cx = int(x)
-    for c in text:
-        rows = _GLYPHS[c]
-        for r, bits in enumerate(rows):
-            for k, b in enumerate(bits):
-                if b == "1":
-                    y0, x0 = int(y) + r * s, cx + k * s
-                    img[max(y0, 0):max(min(y0 + s, H), 0), max(x0, 0):max(min(x0 + s, W), 0), :3] = col[0]
-        cx += (len(rows[0]) + 1) * s
+    x, y = int(x), int(y)
+    y0, y1, x0, x1 = max(y, 0), min(y + mask.shape[0], H), max(x, 0), min(x + mask.shape[1], W)
+    if y0 < y1 and x0 < x1:
+        img[y0:y1, x0:x1, :3][mask[y0 - y:y1 - y, x0 - x:x1 - x]] = col[0]
     return img
