@@ -49,6 +49,7 @@ from sphear_core.registration.nricp import PRIORS  # noqa: E402
 from sphear_core.registration.pipeline import (  # noqa: E402
     ADAPTIVE_SAMPLING,
     LR_WARMUP_MAX,
+    POINT_WEIGHTS_SOURCE,
     REFINE_LANDMARK_GROUPS,
     REFINE_LANDMARK_ROBUST,
     REFINE_LANDMARK_WEIGHT,
@@ -202,10 +203,14 @@ def run_target(template, ict, idx, variant, expression, args, cache: Path) -> di
     for icp in ICP_METHODS:
         cached_icp = (done or {}).get("methods", {}).get(icp)
         made = (cached_icp or {}).get("refine_landmarks") or {}
-        if icp in args.methods and "groups" in made and any(not _same_numbers(made[k], asked[k]) for k in asked):
+        if icp in args.methods and "groups" in made and (
+                any(not _same_numbers(made[k], asked[k]) for k in ("groups", "robust_m"))
+                or made.get("point_weights") != asked["point_weights"]):  # None before stop 36
             raise SystemExit(f"{out}: its {LABELS[icp]} was made with the ICP landmark groups {made['groups']}, "
-                             f"robust {made['robust_m']} (m), not {asked['groups']}, robust {asked['robust_m']}; "
-                             f"use another --out (a copy of this one without its {icp} results recomputes them)")
+                             f"robust {made['robust_m']} (m), point weights {made.get('point_weights')}, not "
+                             f"{asked['groups']}, robust {asked['robust_m']}, point weights {asked['point_weights']}; "
+                             f"use another --out (a copy of this one without its {icp} results recomputes them, or "
+                             f"pass --no-refine-landmark-reliability for one made before stop 36)")
         if icp in args.methods and cached_icp is not None and _made_prior(cached_icp) != args.refine_prior:
             raise SystemExit(f"{out}: its {LABELS[icp]} was made with the ICP prior {_made_prior(cached_icp)}, not "
                              f"{args.refine_prior}; pass --refine-prior {_made_prior(cached_icp)}, or use another --out "
@@ -245,7 +250,7 @@ def run_target(template, ict, idx, variant, expression, args, cache: Path) -> di
                     print(f"  {name}: landmarks found again, {'the same' if same else 'NOT the same'} as the SR "
                           f"run's (mean error {np.nanmean(err):.3f} against {np.mean(was[was >= 0]):.3f} mm)", flush=True)
                     np.save(saved, P)
-                marks = _icp_landmarks(template, args, P)
+                marks = _icp_landmarks(template, args, P, done["landmarks"])
             for m in add:
                 done["methods"][m] = _derived(m, template, R, tgt, done["methods"]["sr"], marks,
                                               args.refine_landmark_weight, _icp_groups(args), args.refine_prior,
@@ -487,17 +492,21 @@ def _scan_landmarks(template, tgt, args, seed: int):
     return np.where(lm.valid[:, None], P, np.nan), lm_info, lm.face, lm.bary  # the same landmarks for every method
 
 
-def _icp_landmarks(template, args, P):
+def _icp_landmarks(template, args, P, lm_info: dict):
     """The ICP's landmark pairs as register() makes them (pipeline.refine_landmark_pairs, the template
     side that of the other methods, the groups and robust scales of ``--refine-landmark-groups`` and
-    ``--refine-landmark-robust``), or None when ``--refine-landmark-weight 0`` leaves the term out."""
-    from sphear_core.registration.pipeline import refine_landmark_pairs
+    ``--refine-landmark-robust``, each pair also weighed by how well the landmark correction places its
+    landmark when it corrected them (``lm_info``), unless ``--no-refine-landmark-reliability``), or None when
+    ``--refine-landmark-weight 0`` leaves the term out."""
+    from sphear_core.landmarks.correction import load_correction
+    from sphear_core.registration.pipeline import icp_point_weights, refine_landmark_pairs
 
     if args.refine_landmark_weight <= 0:
         return None
     g = _icp_groups(args)
+    weights = None if args.no_refine_landmark_reliability else icp_point_weights(load_correction(template), lm_info)
     return refine_landmark_pairs(template, P, _template_landmarks(template, args), groups=g["groups"],
-                                 robust=g["robust_m"])
+                                 robust=g["robust_m"], point_weights=weights)
 
 
 def _icp_groups(args) -> dict:
@@ -506,7 +515,9 @@ def _icp_groups(args) -> dict:
     given = refine_landmark_options(args)  # None where not given: register()'s defaults
     groups, robust = given["refine_landmark_groups"], given["refine_landmark_robust"]
     return {"groups": dict(REFINE_LANDMARK_GROUPS if groups is None else groups),
-            "robust_m": dict(REFINE_LANDMARK_ROBUST if robust is None else robust)}
+            "robust_m": dict(REFINE_LANDMARK_ROBUST if robust is None else robust),
+            "point_weights": POINT_WEIGHTS_SOURCE if args.landmarks == "auto" and not args.no_landmark_correction
+            and not args.no_refine_landmark_reliability else None}
 
 
 def _run_target(template, ict, idx, variant, expression, args, name: str, out: Path, done: dict | None = None) -> dict:
@@ -572,7 +583,7 @@ def _run_target(template, ict, idx, variant, expression, args, name: str, out: P
     if derive and R_sr is None and "sr" in result["methods"] and out.with_name(f"{name}_sr.npy").is_file():
         R_sr = np.load(out.with_name(f"{name}_sr.npy")).astype(np.float64)
     if derive and R_sr is not None:
-        marks = _icp_landmarks(template, args, P)
+        marks = _icp_landmarks(template, args, P, result["landmarks"])
         for d in derive:
             result["methods"][d] = _derived(d, template, R_sr, tgt, result["methods"]["sr"], marks,
                                             args.refine_landmark_weight, _icp_groups(args), args.refine_prior,

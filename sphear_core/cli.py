@@ -124,17 +124,15 @@ def cmd_landmark_correction(args) -> int:
         build_correction,
         fit_training_scans,
         load_correction,
+        original_scans,
         save_correction,
-        training_scans,
     )
     from sphear_core.template.template import load_template
 
     tpl = load_template(args.template)
     if args.from_model:
         old = load_correction(tpl, args.from_model)
-        if old.info.get("mirrored"):
-            raise SystemExit(f"{args.from_model} was fitted with mirror images already; refit from the renders (--work)")
-        P, G = training_scans(old)
+        P, G = original_scans(old)  # without the mirror images a model fitted with them holds
         info = {k: old.info[k] for k in ("heads", "first_index", "source") if k in old.info}
         model = fit_training_scans(tpl, P, G, mirror=not args.no_mirror,
                                    info={**info, "refitted_from": Path(args.from_model).name})
@@ -226,15 +224,19 @@ def add_refine_landmark_arguments(p: argparse.ArgumentParser) -> None:
                         "in mm at which that halves their weight (default: "
                         + (" ".join(f"{g}:{s * 1e3:g}" for g, s in REFINE_LANDMARK_ROBUST.items()) or "none")
                         + "; given with no groups: none)")
+    p.add_argument("--no-refine-landmark-reliability", action="store_true",
+                   help="weigh every corrected automatic landmark in the ICP as its group does, not also by how well "
+                        "the landmark correction places it on held-out heads")
 
 
 def refine_landmark_options(args) -> dict:
-    """register()'s ``refine_landmark_groups`` ({group: weight}) and ``refine_landmark_robust``
-    ({group: scale in m}, from the command line's mm) from :func:`add_refine_landmark_arguments`'
-    options; None where not given (register()'s defaults)."""
+    """register()'s ``refine_landmark_groups`` ({group: weight}), ``refine_landmark_robust``
+    ({group: scale in m}, from the command line's mm) and ``refine_landmark_reliability`` from
+    :func:`add_refine_landmark_arguments`' options; None where not given (register()'s defaults)."""
     groups, robust = args.refine_landmark_groups, args.refine_landmark_robust
     return {"refine_landmark_groups": None if groups is None else dict(groups),
-            "refine_landmark_robust": None if robust is None else {g: mm * 1e-3 for g, mm in robust}}
+            "refine_landmark_robust": None if robust is None else {g: mm * 1e-3 for g, mm in robust},
+            "refine_landmark_reliability": not args.no_refine_landmark_reliability}
 
 
 def _forward(fn_name: str):
@@ -295,7 +297,8 @@ def build_parser() -> argparse.ArgumentParser:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--work", default=None, help="folder for the training heads' landmarks (resumable)")
     src.add_argument("--from-model", default=None, help="refit from the training scans a model file holds "
-                   "(landmark_correction.training_scans) instead of rendering them")
+                   "(landmark_correction.original_scans: those of a model fitted with mirror images without them) "
+                   "instead of rendering them")
     p.add_argument("--no-mirror", action="store_true",
                    help="train on the heads as they are only, not also on their mirror images")
     p.add_argument("--out", default=None, help="default: the committed asset")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -35,6 +37,42 @@ def test_the_regression_learns_a_detectors_systematic_error_and_cross_validation
     held = [np.linalg.norm(m.predict(X[i]) - Y[i], axis=1).mean() for i in range(50, 60)]
     raw = [np.linalg.norm(X[i] - Y[i], axis=1).mean() for i in range(50, 60)]
     assert np.mean(held) < 0.3 * np.mean(raw)
+
+
+def test_held_out_errors_give_each_point_its_spread_and_the_icp_weight_follows_it(template, tmp_path):
+    """At 10 of 40 toy points the true shape varies in a way the detector does not see: their held-out error
+    after the correction (the model's spread) is the largest, so point_weights trusts them least, within its
+    clip, 1 at the median point, and the lowest for a landmark the model does not correct. The spread survives
+    the model file; a file without one loads without it, and one whose spread does not fit the points is refused."""
+    from sphear_core.io.modelfile import save_model_file
+
+    rng = np.random.default_rng(3)
+    T, X, Y = _toy(rng, 80)
+    Y[:, :10] += rng.normal(0, 2e-3, Y[:, :10].shape)  # what the detections cannot tell
+    points = np.arange(len(T))
+    err = lc.held_out_errors(X, Y, points, T, 1e-6)
+    assert err.shape == (80, 40) and np.isfinite(err).all()
+    cv = lc.cross_validate(X, Y, points, T, [1e-6])
+    assert np.isclose(cv[1e-6], err.mean(1).mean())  # cross_validate averages the same errors
+    spread = lc.spread_of(err)
+    assert spread[:10].min() > 3 * spread[10:].max(), spread
+    m = replace(lc.fit_correction(X, Y, points + 100, T, ridge=1e-6), spread=spread)  # landmarks 100-139
+    w = m.point_weights()
+    assert w.shape == (478,) and np.isclose(np.median(w[100:140]), 1.0, atol=0.3)
+    assert (w[100:110] == lc.POINT_WEIGHT_RANGE[0]).all() and w[110:140].min() > 0.4 > w[100:110].max()
+    assert (w[:100] == lc.POINT_WEIGHT_RANGE[0]).all() and (w[140:] == lc.POINT_WEIGHT_RANGE[0]).all()
+    assert w.max() <= lc.POINT_WEIGHT_RANGE[1]
+    again = lc.load_correction(template, lc.save_correction(tmp_path / "s.npz", template, m))
+    assert np.allclose(again.spread, spread) and np.allclose(again.point_weights(), w)
+    arrays = {"points": m.points, "T": m.T, "x_mean": m.x_mean, "y_mean": m.y_mean, "A": m.A, "B": m.B}
+    old = lc.load_correction(template, save_model_file(tmp_path / "old.npz", arrays, component=lc.COMPONENT,
+                                                       template_hash=template.hash))
+    assert old.spread is None and old.point_weights() is None
+    for bad in (spread[:-1], np.where(points == 3, 0.0, spread)):
+        f = save_model_file(tmp_path / "bad.npz", {**arrays, "spread": bad}, component=lc.COMPONENT,
+                            template_hash=template.hash)
+        with pytest.raises(ModelFileError, match="do not fit together"):
+            lc.load_correction(template, f)
 
 
 def test_the_facemesh_mirror_map_pairs_the_two_sides_of_the_face(shared_data):
@@ -91,8 +129,8 @@ def test_mirrored_scans_teach_the_regression_the_other_side():
 
 def test_a_model_gives_back_the_training_scans_it_was_fitted_on(template, tmp_path):
     """training_scans recovers the detected and true deviations from A and B, and the landmarks that
-    were missing, also after the float32 round trip of the model file; a mirrored model refuses to
-    be refitted from (its scans already hold their mirror images)."""
+    were missing, also after the float32 round trip of the model file; of a mirrored model,
+    original_scans gives the scans without their mirror images, and the command line refits from them."""
     rng = np.random.default_rng(5)
     T, X, Y = _toy(rng, 30, K=478)
     points = np.arange(468)
@@ -108,10 +146,20 @@ def test_a_model_gives_back_the_training_scans_it_was_fitted_on(template, tmp_pa
         assert np.nanmax(np.abs(P[:, points] - T - X)) < 1e-8 and np.nanmax(np.abs(G[:, points] - T - Y)) < 1e-7
     from sphear_core.cli import main
 
-    mirrored = lc.save_correction(tmp_path / "mirrored.npz", template, lc.LandmarkCorrection(
-        m.points, m.T, m.x_mean, m.y_mean, m.A, m.B, {**m.info, "mirrored": True}))
-    with pytest.raises(SystemExit, match="mirror images already"):
-        main(["landmark-correction", "--from-model", str(mirrored), "--out", str(tmp_path / "x.npz")])
+    assert all(np.array_equal(a, b, equal_nan=True) for a, b in zip(lc.original_scans(m), lc.training_scans(m),
+                                                                      strict=True))
+    flipped = X * [-1.0, 1.0, 1.0]  # stand-ins for the mirror images, after the scans as fit_training_scans puts them
+    both = lc.fit_correction(np.concatenate([X, flipped]), np.concatenate([Y, Y * [-1.0, 1.0, 1.0]]), points, T,
+                             ridge=1e-4, info={"mirrored": True, "scans": 30})
+    P, G = lc.original_scans(both)
+    assert P.shape == (30, 478, 3) and np.nanmax(np.abs(P[:, points] - T - X)) < 1e-8
+    with pytest.raises(InputError, match="holds 29 scans and their mirror images, but it has 60 rows"):
+        lc.original_scans(replace(both, info={**both.info, "scans": 29}))
+    mirrored = lc.save_correction(tmp_path / "mirrored.npz", template, both)
+    assert main(["landmark-correction", "--from-model", str(mirrored), "--no-mirror", "--out", str(tmp_path / "r.npz")]) == 0
+    refit = lc.load_correction(template, tmp_path / "r.npz")
+    assert refit.info["scans"] == 30 and not refit.info["mirrored"] and refit.info["refitted_from"] == "mirrored.npz"
+    assert refit.spread is not None and refit.spread.shape == refit.points.shape
     for both in ([], ["--work", str(tmp_path / "w"), "--from-model", str(mirrored)]):  # one source, not none or two
         with pytest.raises(SystemExit) as e:
             main(["landmark-correction", *both, "--out", str(tmp_path / "x.npz")])
@@ -182,6 +230,11 @@ def test_the_committed_model_loads_without_pickle_and_refuses_a_bad_or_foreign_f
     assert m.info["first_index"] == lc.TRAIN_FIRST_INDEX and m.info["ridge"] in lc.RIDGES
     cv = m.info["cross_validation_mm"]
     assert cv[str(m.info["ridge"])] < cv["as detected"]
+    # each point's held-out error (stop 36): 1-4.5 mm, their RMS above the mean error cross-validation reports
+    assert m.spread.shape == m.points.shape and 0.8e-3 < m.spread.min() and m.spread.max() < 6e-3
+    assert np.sqrt(np.mean(m.spread ** 2)) * 1e3 > cv[str(m.info["ridge"])]
+    w = m.point_weights()
+    assert np.isclose(np.median(w[m.points]), 1.0, atol=1e-3) and w.min() == lc.POINT_WEIGHT_RANGE[0] and w.max() > 2
     p = lc.save_correction(tmp_path / "c.npz", template, m)
     again = lc.load_correction(template, p)
     assert np.allclose(again.predict(np.zeros_like(m.T)), m.predict(np.zeros_like(m.T)), atol=1e-9)
@@ -254,7 +307,7 @@ def test_register_corrects_auto_landmarks_by_default_and_says_so(template, monke
     corrects them with the committed model and records it; landmark_correction=False and the
     defined template side leave them as detected, and say why."""
     import sphear_core.registration.pipeline as pl
-    from sphear_core.landmarks.template_facemesh import reliable_points
+    from sphear_core.landmarks.template_facemesh import reliable_points, template_facemesh_landmarks
     from sphear_core.registration.prior import template_surface
 
     T = reliable_points(template)
@@ -268,6 +321,23 @@ def test_register_corrects_auto_landmarks_by_default_and_says_so(template, monke
     assert m == {"applied": False, "why": "not asked for"}
     m = pl.register(V, F, template_landmarks="defined", **kw).metrics["landmarks"]["correction"]
     assert not m["applied"] and m["why"] == "the template side is the defined points"
+    # the ICP weighs each corrected landmark's pair by the model's held-out error there (stop 36), unless told not to
+    seen = {}
+    monkeypatch.setattr(pl, "refine_nricp", lambda tpl, ids, R, *a, **k: seen.update(k) or R)
+    fm = template_facemesh_landmarks(template).reliable(template)
+    model = lc.load_correction(template)
+    kw.update(refine_iterations=1)
+    for reliability, expect in ((True, pl.POINT_WEIGHTS_SOURCE), (False, None)):
+        r = pl.register(V, F, refine_landmark_reliability=reliability, **kw)
+        assert r.metrics["refine_landmarks"]["point_weights"] == expect
+        pw = model.point_weights() if reliability else None
+        assert np.allclose(seen["landmarks"][3], pl.refine_landmark_pairs(template, r.scan_landmarks, fm,
+                                                                          point_weights=pw)[3])
+    plain = pl.refine_landmark_pairs(template, r.scan_landmarks, fm)[3]
+    weighed = pl.refine_landmark_pairs(template, r.scan_landmarks, fm, point_weights=model.point_weights())[3]
+    assert not np.allclose(plain, weighed)
+    assert pl.icp_point_weights(model, {"correction": {"applied": False}}) is None
+    assert pl.icp_point_weights(None, {"correction": {"applied": True}}) is None
     from sphear_core.cli import build_parser
 
     assert not build_parser().parse_args(["register", "--scan", "s", "--out", "o"]).no_landmark_correction
@@ -275,22 +345,27 @@ def test_register_corrects_auto_landmarks_by_default_and_says_so(template, monke
 
 def test_benchmark_refuses_a_cache_whose_icp_had_other_landmark_groups(tmp_path):
     """The benchmark's --refine-landmark-groups / --refine-landmark-robust reach the ICP's landmark
-    pairs (robust scales given in mm, kept in m), are recorded with each SR + ICP refine result, and
-    a cached target made with other ones is refused instead of mixed into the table."""
+    pairs (robust scales given in mm, kept in m), are recorded with each SR + ICP refine result, as is
+    whether the corrected landmarks' pairs were weighed by the model's held-out error
+    (--no-refine-landmark-reliability), and a cached target made with other ones is refused instead of
+    mixed into the table."""
     import argparse
     import json
 
     bench = _benchmark()
     args = argparse.Namespace(drop_landmarks=[], methods=["sr", "sr_refine"], collect_only=True,
-                              refine_landmark_groups=None, refine_landmark_robust=None, refine_prior="deformation")
+                              refine_landmark_groups=None, refine_landmark_robust=None, refine_prior="deformation",
+                              landmarks="auto", no_landmark_correction=False, no_refine_landmark_reliability=False)
     made = bench._icp_groups(args)
-    assert made == {"groups": dict(bench.REFINE_LANDMARK_GROUPS), "robust_m": dict(bench.REFINE_LANDMARK_ROBUST)}
+    assert made == {"groups": dict(bench.REFINE_LANDMARK_GROUPS), "robust_m": dict(bench.REFINE_LANDMARK_ROBUST),
+                    "point_weights": bench.POINT_WEIGHTS_SOURCE}
     cached = {"landmarks": {}, "methods": {"sr_refine": {"refine_landmarks": {"pairs": 69, "weight": 10.0, **made}}}}
     (tmp_path / "clean_neutral_00.json").write_text(json.dumps(cached))
     assert bench.run_target(None, None, 0, "clean", False, args, tmp_path) == cached  # the same groups: kept
     args.refine_landmark_groups = [("lips", 1.0), ("nose", 0.5)]
     args.refine_landmark_robust = [("nose", 2.0)]
-    assert bench._icp_groups(args) == {"groups": {"lips": 1.0, "nose": 0.5}, "robust_m": {"nose": 2e-3}}
+    assert bench._icp_groups(args) == {"groups": {"lips": 1.0, "nose": 0.5}, "robust_m": {"nose": 2e-3},
+                                       "point_weights": bench.POINT_WEIGHTS_SOURCE}
     with pytest.raises(SystemExit, match="ICP landmark groups"):
         bench.run_target(None, None, 0, "clean", False, args, tmp_path)
     args.refine_landmark_groups, args.refine_landmark_robust = None, []  # the default groups, none down-weighted
@@ -299,6 +374,18 @@ def test_benchmark_refuses_a_cache_whose_icp_had_other_landmark_groups(tmp_path)
         bench.run_target(None, None, 0, "clean", False, args, tmp_path)
     args.methods = ["sr", "nricp"]  # a table without SR + ICP refine mixes nothing
     assert bench.run_target(None, None, 0, "clean", False, args, tmp_path) == cached
+    # made before stop 36, without point weights: refused at today's default, kept when asked for without them
+    args.methods, args.refine_landmark_robust = ["sr", "sr_refine"], None
+    old = {"landmarks": {}, "methods": {"sr_refine": {"refine_landmarks": {
+        "pairs": 69, "weight": 10.0, "groups": made["groups"], "robust_m": made["robust_m"]}}}}
+    (tmp_path / "clean_neutral_00.json").write_text(json.dumps(old))
+    with pytest.raises(SystemExit, match="point weights None, not .* held-out error.*--no-refine-landmark-reliability"):
+        bench.run_target(None, None, 0, "clean", False, args, tmp_path)
+    args.no_refine_landmark_reliability = True
+    assert bench._icp_groups(args)["point_weights"] is None
+    assert bench.run_target(None, None, 0, "clean", False, args, tmp_path) == old
+    args.no_refine_landmark_reliability, args.no_landmark_correction = False, True  # nothing corrected, no weights
+    assert bench._icp_groups(args)["point_weights"] is None
 
 
 def test_benchmark_records_the_icp_prior_and_refuses_a_cache_made_with_another(tmp_path, monkeypatch):
@@ -324,7 +411,8 @@ def test_benchmark_records_the_icp_prior_and_refuses_a_cache_made_with_another(t
     assert np.array_equal(np.load(tmp_path / "r.npy"), R)  # its vertices saved, as every method's are
 
     args = argparse.Namespace(drop_landmarks=[], methods=["sr", "sr_refine"], collect_only=True,
-                              refine_landmark_groups=None, refine_landmark_robust=None, refine_prior="rigid")
+                              refine_landmark_groups=None, refine_landmark_robust=None, refine_prior="rigid",
+                              landmarks="auto", no_landmark_correction=False, no_refine_landmark_reliability=False)
     made = {"pairs": 69, "weight": 10.0, **bench._icp_groups(args)}
     cached = {"landmarks": {}, "methods": {"sr_refine": {"refine_landmarks": made, "refine_prior": "rigid"}}}
     (tmp_path / "clean_neutral_00.json").write_text(json.dumps(cached))
@@ -368,7 +456,8 @@ def test_benchmark_oracle_icp_starts_from_the_truth_and_is_asked_for_by_name(tmp
 
     args = argparse.Namespace(drop_landmarks=[], methods=["sr", "gt_refine"], collect_only=True,
                               refine_landmark_groups=[("lips", 1.0)], refine_landmark_robust=None,
-                              refine_prior="deformation")
+                              refine_prior="deformation", landmarks="auto", no_landmark_correction=False,
+                              no_refine_landmark_reliability=False)
     cached = {"landmarks": {}, "methods": {"gt_refine": {"refine_landmarks": {
         "pairs": 40, "weight": 10.0, "groups": {"lips": 1.0, "nose": 1.0}, "robust_m": {}}}}}
     (tmp_path / "clean_neutral_00.json").write_text(json.dumps(cached))
@@ -450,7 +539,7 @@ def test_benchmark_derives_the_icp_from_a_cached_sr_result_when_it_completes_ano
     args = argparse.Namespace(drop_landmarks=[], methods=["sr", "nricp", "sr_refine"], collect_only=False,
                               refine_landmark_groups=None, refine_landmark_robust=None, refine_prior="rigid",
                               landmarks="auto", no_landmark_correction=False, template_landmarks="facemesh",
-                              refine_landmark_weight=10.0)
+                              refine_landmark_weight=10.0, no_refine_landmark_reliability=False)
     r = bench.run_target(template, None, 0, "clean", False, args, tmp_path)
     assert set(r["methods"]) == {"sr", "nricp", "sr_refine"}, r["methods"].keys()
     assert np.allclose(derived["sr_refine"], R_sr.astype(np.float32))  # from the saved SR vertices

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from sphear_core.errors import InputError, MeshError
+from sphear_core.errors import InputError, MeshError, ShapeError
 from sphear_core.registration.pipeline import prepare_scan
 
 pytestmark = pytest.mark.torch
@@ -607,6 +607,13 @@ def test_nricp_landmark_term_places_the_lips_where_the_closest_points_cannot(tem
     for sc in (0.0, -1e-3, np.nan):
         with pytest.raises(InputError, match="robust scale of landmark group 'nose'"):
             refine_landmark_pairs(template, template.landmark_points(full, "478"), robust={"nose": sc})
+    # per-landmark weights (the landmark correction's, icp_point_weights) scale each pair's group weight
+    pw = np.linspace(0.25, 4.0, 478)
+    weighed = refine_landmark_pairs(template, template.landmark_points(full, "478"), point_weights=pw)
+    assert np.allclose(weighed[3], marks[3] * pw[:N_FACE_MESH_POINTS]) and np.array_equal(weighed[4], marks[4])
+    for bad, what in ((pw[:468], ShapeError), (-pw, InputError), (np.where(pw > 1, np.nan, pw), InputError)):
+        with pytest.raises(what, match="point_weights"):
+            refine_landmark_pairs(template, template.landmark_points(full, "478"), point_weights=bad)
     with pytest.raises(InputError, match="scales must be"):
         refine_nricp(template, ids, rest, S, G, sim, iterations=1, landmarks=(*marks[:4], np.zeros(len(marks[0]))))
     # each pair's own weight scales its rows as the term's weight does
@@ -806,7 +813,7 @@ def test_register_trains_with_its_documented_defaults_and_takes_overrides(templa
     rec = register(V, F, steps=12, **kw).metrics["refine_landmarks"]
     groups = template.landmark_groups
     assert rec == {"groups": REFINE_LANDMARK_GROUPS, "robust_m": REFINE_LANDMARK_ROBUST,
-                   "weight": REFINE_LANDMARK_WEIGHT, "pairs": rec["pairs"]}
+                   "weight": REFINE_LANDMARK_WEIGHT, "pairs": rec["pairs"], "point_weights": None}  # given: not reweighed
     assert set(REFINE_LANDMARK_ROBUST) == {"face_oval", "others"} and "lips" not in REFINE_LANDMARK_ROBUST
     assert len({*groups["lips"], *groups["face_oval"]}) < rec["pairs"] <= 468  # the whole face mesh, where found
 
@@ -840,7 +847,7 @@ def test_register_cli_paper_mode_and_training_overrides(tmp_path, template):
     m = json.loads((tmp_path / "groups" / "metrics.json").read_text())
     groups = template.landmark_groups
     assert m["refine_landmarks"] == {"groups": {"nose": 2.0, "lips": 0.5}, "robust_m": {"nose": 0.002}, "weight": 10.0,
-                                     "pairs": len(groups["nose"]) + len(groups["lips"])}
+                                     "pairs": len(groups["nose"]) + len(groups["lips"]), "point_weights": None}
 
 
 def test_register_cli_defaults_are_register_defaults():

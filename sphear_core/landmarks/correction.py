@@ -19,6 +19,10 @@ replaced by the prediction, go back, and are snapped onto the scan again. A poin
 :data:`MAX_SHIFT_M` keeps its detection (the prediction is trusted only as far as the training
 heads reach), and landmarks with too few of the model's points found are left as detected.
 
+How well each point is corrected differs (held out, 1.1 to 4.5 mm RMS; by group on average the nose 1.4 mm,
+the lips 2.3, the face oval 3.5): the model keeps each point's held-out error (``spread``), and :meth:`LandmarkCorrection.point_weights`
+turns it into a weight for the registration's ICP, which trusts a point the more, the better it is corrected.
+
 The model is computed by the project (``sphear landmark-correction``, about 20 s of rendering and
 detection per training scan) and committed as ``assets/registration/landmark_correction.npz``; a
 file made for another template is refused.
@@ -27,7 +31,7 @@ file made for another template is refused.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +46,7 @@ MAX_SHIFT_M = 0.008  # a prediction moving a landmark farther than this is not u
 MIN_FOUND = 0.9  # of the model's points, the fraction a scan's landmarks must have for the correction
 MIRROR = np.array([-1.0, 1.0, 1.0])  # x -> -x (any plane would do: the similarity onto the template's points takes out the rest)
 RIDGE = 1e-3  # fit_correction's default ridge (m^2, over all the model's coordinates): the committed model's, which build_correction chose by CV
+POINT_WEIGHT_RANGE = (0.25, 4.0)  # point_weights' clip; points the model does not correct get the lowest
 
 
 @dataclass(frozen=True)
@@ -50,7 +55,8 @@ class LandmarkCorrection:
     FaceMesh points there (template frame, m); ``x_mean``, ``y_mean`` (3K,) the training scans'
     mean detected and true deviations from ``T``; ``A`` (n, 3K) the centred detected deviations and
     ``B`` (n, 3K) the dual ridge solution, so that a deviation ``x`` predicts
-    ``y_mean + ((x - x_mean) A^T) B``."""
+    ``y_mean + ((x - x_mean) A^T) B``; ``spread`` (K,) each point's held-out RMS error after the
+    correction (m; :func:`held_out_errors`), None in a model file made before stop 36."""
 
     points: np.ndarray
     T: np.ndarray
@@ -59,6 +65,19 @@ class LandmarkCorrection:
     A: np.ndarray
     B: np.ndarray
     info: dict
+    spread: np.ndarray | None = None
+
+    def point_weights(self) -> np.ndarray | None:
+        """(478,) a weight per landmark for the ICP's landmark term, from how well the model corrects it:
+        ``(median spread / spread)^2`` (the inverse variance, 1 at the median point), clipped to
+        :data:`POINT_WEIGHT_RANGE`; a landmark the model does not correct gets the lowest. None without
+        ``spread``."""
+        if self.spread is None:
+            return None
+        s = np.asarray(self.spread, np.float64)
+        w = np.full(478, POINT_WEIGHT_RANGE[0])
+        w[self.points] = np.clip((np.median(s) / s) ** 2, *POINT_WEIGHT_RANGE)
+        return w
 
     def predict(self, deviation: np.ndarray) -> np.ndarray:
         """(K, 3) the true deviation from ``T`` the model expects for a detected one (K, 3; NaN
@@ -143,24 +162,39 @@ def fit_correction(X: np.ndarray, Y: np.ndarray, points: np.ndarray, T: np.ndarr
                               {"ridge": ridge, "n_train": len(X), **(info or {})})
 
 
-def cross_validate(X: np.ndarray, Y: np.ndarray, points, T, ridges, folds: int = 5, seed: int = 0,
-                   mirrored: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
-    """Mean landmark error (m, in the template's frame) of held-out training scans, per ridge, and as
-    detected. ``mirrored`` (Xm, Ym), the same scans mirrored, join the training folds only, each with
-    its own scan, so a held-out scan's mirror image is never trained on."""
+def held_out_errors(X: np.ndarray, Y: np.ndarray, points, T, ridge: float, folds: int = 5, seed: int = 0,
+                    mirrored: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """(n, K) each training scan's landmark errors (m, in the template's frame; NaN where its truth is
+    missing) under a model fitted at ``ridge`` without its fold. ``mirrored`` (Xm, Ym), the same scans
+    mirrored, join the training folds only, each with its own scan, so a held-out scan's mirror image
+    is never trained on."""
     n = len(X)
     fold = np.random.default_rng(seed).permutation(n) % folds
+    err = np.full(np.shape(X)[:2], np.nan)
+    for k in range(folds):
+        tr = fold != k
+        Xt, Yt = (X[tr], Y[tr]) if mirrored is None else (np.concatenate([X[tr], mirrored[0][tr]]),
+                                                           np.concatenate([Y[tr], mirrored[1][tr]]))
+        m = fit_correction(Xt, Yt, points, T, ridge=ridge)
+        for i in np.where(~tr)[0]:
+            err[i] = np.linalg.norm(m.predict(X[i]) - Y[i], axis=1)
+    return err
+
+
+def cross_validate(X: np.ndarray, Y: np.ndarray, points, T, ridges, folds: int = 5, seed: int = 0,
+                   mirrored: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
+    """Mean landmark error (m, in the template's frame) of held-out training scans
+    (:func:`held_out_errors`), per ridge, and as detected."""
     out = {"as detected": float(np.nanmean(np.linalg.norm(X - Y, axis=2)))}
     for r in ridges:
-        e = []
-        for k in range(folds):
-            tr = fold != k
-            Xt, Yt = (X[tr], Y[tr]) if mirrored is None else (np.concatenate([X[tr], mirrored[0][tr]]),
-                                                               np.concatenate([Y[tr], mirrored[1][tr]]))
-            m = fit_correction(Xt, Yt, points, T, ridge=r)
-            e += [float(np.nanmean(np.linalg.norm(m.predict(X[i]) - Y[i], axis=1))) for i in np.where(fold == k)[0]]
-        out[float(r)] = float(np.mean(e))
+        err = held_out_errors(X, Y, points, T, r, folds, seed, mirrored)
+        out[float(r)] = float(np.mean(np.nanmean(err, axis=1)))
     return out
+
+
+def spread_of(err: np.ndarray) -> np.ndarray:
+    """(K,) each point's RMS over the scans of :func:`held_out_errors`' ``err`` (n, K)."""
+    return np.sqrt(np.nanmean(np.asarray(err, np.float64) ** 2, axis=0))
 
 
 def training_sample(template, ict, seed: int, *, variant: str, expression: bool, lm=None):
@@ -249,11 +283,12 @@ def fit_training_scans(template, P_all: np.ndarray, G_all: np.ndarray, *, ridges
     both = pairs(mirror_landmarks(P_all, mirror_map), mirror_landmarks(G_all, mirror_map)) if mirror else None
     cv = cross_validate(X, Y, points, T, ridges, mirrored=both)
     ridge = min(ridges, key=lambda r: cv[float(r)])
+    spread = spread_of(held_out_errors(X, Y, points, T, ridge, mirrored=both))
     info = {**(info or {}), "scans": len(X), "mirrored": bool(mirror),
             "cross_validation_mm": {str(k): round(v * 1e3, 4) for k, v in cv.items()}}
     if mirror:
         X, Y = np.concatenate([X, both[0]]), np.concatenate([Y, both[1]])
-    return fit_correction(X, Y, points, T, ridge=ridge, info=info)
+    return replace(fit_correction(X, Y, points, T, ridge=ridge, info=info), spread=spread)
 
 
 def training_scans(model: LandmarkCorrection) -> tuple[np.ndarray, np.ndarray]:
@@ -276,6 +311,20 @@ def training_scans(model: LandmarkCorrection) -> tuple[np.ndarray, np.ndarray]:
     return P, G
 
 
+def original_scans(model: LandmarkCorrection) -> tuple[np.ndarray, np.ndarray]:
+    """The training scans as they were rendered (:func:`training_scans` without the mirror images a
+    model fitted with them also holds: :func:`fit_training_scans` puts those after the scans), for
+    :func:`fit_training_scans` to refit with or without them."""
+    P, G = training_scans(model)
+    if not model.info.get("mirrored"):
+        return P, G
+    n = int(model.info.get("scans", -1))
+    if 2 * n != len(P):
+        raise InputError(f"the landmark correction says it holds {n} scans and their mirror images, "
+                         f"but it has {len(P)} rows")
+    return P[:n], G[:n]
+
+
 def points_of(template, min_found: float, P_all: np.ndarray, lm=None) -> np.ndarray:
     """The landmark indices (of the 468 face points) the model uses: reliable on the template and
     found on at least ``min_found`` of the training scans ``P_all`` (n, 478, 3)."""
@@ -291,6 +340,8 @@ def save_correction(path, template, model: LandmarkCorrection) -> Path:
 
     arrays = {"points": model.points, "T": model.T, "x_mean": model.x_mean, "y_mean": model.y_mean,
               "A": model.A.astype(np.float32), "B": model.B.astype(np.float32)}
+    if model.spread is not None:
+        arrays["spread"] = np.asarray(model.spread, np.float64)
     return save_model_file(path, arrays, component=COMPONENT, template_hash=template.hash,
                            dims={"points": len(model.points), "n_train": len(model.A)},
                            extra={"training": model.info})
@@ -313,11 +364,13 @@ def load_correction(template, path=None) -> LandmarkCorrection | None:
         log.warning("%s was made for another template; the automatic landmarks are not corrected", p)
         return None
     a = {k: np.asarray(mf[k], np.float64) for k in ("T", "x_mean", "y_mean", "A", "B")}
+    spread = np.asarray(mf["spread"], np.float64) if "spread" in mf.arrays else None  # files before stop 36 have none
     K = len(np.asarray(mf["points"]))
     if a["T"].shape != (K, 3) or a["A"].shape != a["B"].shape or a["A"].shape[1:] != (3 * K,) \
-            or a["x_mean"].shape != (3 * K,) or a["y_mean"].shape != (3 * K,) or not all(np.isfinite(v).all() for v in a.values()):
+            or a["x_mean"].shape != (3 * K,) or a["y_mean"].shape != (3 * K,) or not all(np.isfinite(v).all() for v in a.values()) \
+            or (spread is not None and (spread.shape != (K,) or not np.all(spread > 0))):
         from sphear_core.errors import ModelFileError
 
         raise ModelFileError(f"{p}: the landmark correction's arrays do not fit together or are not finite")
     return LandmarkCorrection(np.asarray(mf["points"], np.int64), a["T"], a["x_mean"], a["y_mean"], a["A"], a["B"],
-                              dict(mf.header.get("training", {})))
+                              dict(mf.header.get("training", {})), spread)

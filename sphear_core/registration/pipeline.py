@@ -653,7 +653,8 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
              refine_landmark_weight: float = REFINE_LANDMARK_WEIGHT, refine_landmark_groups: dict | None = None,
              refine_landmark_robust: dict | None = None, progress_callback=None, name: str = "scan",
              colors: ScanColors | None = None, stage_callback=None, orientation: str = "auto",
-             units: str = "auto", landmark_correction: bool = True, **train_options) -> Registration:
+             units: str = "auto", landmark_correction: bool = True, refine_landmark_reliability: bool = True,
+             **train_options) -> Registration:
     """Register the template's skin to a scan.
 
     ``landmarks``: "auto" or a (478, 3) array in the scan's units (NaN = missing).
@@ -696,6 +697,8 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
     ``refine_landmark_weight``}, "others" for the rest of the face mesh) and
     ``refine_landmark_robust`` ({group: scale in m}: its landmarks pull less round by round the
     farther they stay off; {} for none) change them (:func:`refine_landmark_pairs`).
+    ``refine_landmark_reliability`` (default True; stop 36): with corrected automatic landmarks, each
+    pair's weight is also scaled by how well the correction places its landmark (:func:`icp_point_weights`).
     ``progress_callback(step, steps, losses)`` follows the training; ``stage_callback(text)`` is
     told each stage as it starts ("checking the scan", "landmarks: ...", "training", "non-rigid
     ICP", "projection onto the scan", "metrics"), and ``metrics["stage_seconds"]`` records them.
@@ -822,12 +825,13 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
         # the embedding's own surface fit, then the refinement's / projection's
         fit["embedding_template_to_scan_mm"] = _mm(_surface_distance(V, F, R_outer))
         fit["embedding_scan_to_template_mm"] = _mm(_surface_distance(R_outer, outer_F, s2t_points))
-    marks = None
+    marks = point_weights = None
     if refine_iterations:
         stages.start("non-rigid ICP")
         if refine_landmark_weight > 0:  # the template side as L_lmks has it
+            point_weights = icp_point_weights(correction, lm_info) if auto and refine_landmark_reliability else None
             marks = refine_landmark_pairs(tpl, P, fm_landmarks if template_landmarks == "facemesh" else None,
-                                          lm_groups, lm_robust)
+                                          lm_groups, lm_robust, point_weights=point_weights)
         R_outer = refine_nricp(tpl, outer_ids, extend_into_sockets(tpl, outer_ids, R_outer), V, F, sim,
                                iterations=refine_iterations, prior=refine_prior, landmarks=marks,
                                landmark_weight=refine_landmark_weight)[outer_ids]
@@ -851,7 +855,9 @@ def register(scan_V, scan_F, *, template=None, landmarks="auto", steps: int = 10
         "refine_stiffness": list(REFINE_STIFFNESS), "refine_point_weight": REFINE_POINT_WEIGHT,
         "refine_prior": refine_prior,
         "refine_landmarks": None if marks is None else {"groups": lm_groups, "robust_m": lm_robust,
-                                                        "weight": float(refine_landmark_weight), "pairs": len(marks[0])},
+                                                        "weight": float(refine_landmark_weight), "pairs": len(marks[0]),
+                                                        "point_weights": None if point_weights is None
+                                                        else POINT_WEIGHTS_SOURCE},
         "scan_report": {k: v for k, v in rep.__dict__.items()},
         "template_hash": tpl.hash,
     }
@@ -883,8 +889,24 @@ def _check_refine_iterations(n) -> None:
         raise InputError(f"refine_iterations must be an integer >= 0, got {n!r}")
 
 
+POINT_WEIGHTS_SOURCE = "the landmark correction's held-out error per point"
+
+
+def icp_point_weights(correction, lm_info: dict) -> np.ndarray | None:
+    """(478,) weights of the ICP's landmark pairs for automatic landmarks (``lm_info``: what
+    :func:`scan_landmarks_auto` says of them), when ``correction`` corrected them: how well it places
+    each point on held-out heads (:meth:`~sphear_core.landmarks.correction.LandmarkCorrection.point_weights`,
+    the inverse of its squared error, 1 at the median point, 0.25-4), since a pair pulls the skin as
+    hard as its landmark is trusted. None (every pair as its group weighs it) when the landmarks were
+    not corrected or the model does not carry its errors. Chosen on the six tuning heads of index 100,
+    then run on the benchmark's 30 ICT targets (docs/registration.md, *Stop 36*)."""
+    if correction is None or not lm_info.get("correction", {}).get("applied"):
+        return None
+    return correction.point_weights()
+
+
 def refine_landmark_pairs(template, P: np.ndarray, surface_landmarks=None, groups=REFINE_LANDMARK_GROUPS,
-                          robust=REFINE_LANDMARK_ROBUST):
+                          robust=REFINE_LANDMARK_ROBUST, point_weights: np.ndarray | None = None):
     """``(face, bary, points, weights, scales)`` for :func:`refine_nricp`'s landmark term: the
     template's points of the FaceMesh landmark ``groups`` and the scan's landmarks ``P`` (478, 3) of
     the same index, each pair's weight relative to the term's (``groups`` {name: relative weight},
@@ -895,7 +917,8 @@ def refine_landmark_pairs(template, P: np.ndarray, surface_landmarks=None, group
     ``landmark_scale``). ``surface_landmarks`` (a
     :class:`~sphear_core.landmarks.template_facemesh.SurfaceLandmarks`, as register's L_lmks uses
     them with ``template_landmarks="facemesh"``: where FaceMesh finds them on the template, its
-    reliable ones) are the template's points; None: its defined ones. Pairs missing on either side
+    reliable ones) are the template's points; None: its defined ones. ``point_weights`` (478,), when
+    given, scale each landmark's pair weight (:func:`icp_point_weights`). Pairs missing on either side
     are left out."""
     P = np.asarray(P, np.float64)
     check_shape(P, "landmarks", (478, 3))
@@ -914,6 +937,12 @@ def refine_landmark_pairs(template, P: np.ndarray, surface_landmarks=None, group
     weight = np.zeros(len(face))
     for g, w in relative.items():
         weight[members[g]] = np.maximum(weight[members[g]], w)
+    if point_weights is not None:
+        point_weights = np.asarray(point_weights, np.float64)
+        check_shape(point_weights, "point_weights", (len(face),))
+        if not (np.isfinite(point_weights).all() and (point_weights >= 0).all()):
+            raise InputError("point_weights must be finite and >= 0")
+        weight = weight * point_weights
     scale = np.full(len(face), np.inf)
     for g, sc in robust.items():
         scale[members[g]] = np.minimum(scale[members[g]], sc)
