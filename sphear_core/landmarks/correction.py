@@ -185,10 +185,15 @@ def cross_validate(X: np.ndarray, Y: np.ndarray, points, T, ridges, folds: int =
                    mirrored: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
     """Mean landmark error (m, in the template's frame) of held-out training scans
     (:func:`held_out_errors`), per ridge, and as detected."""
+    return cv_summary(X, Y, {float(r): held_out_errors(X, Y, points, T, r, folds, seed, mirrored) for r in ridges})
+
+
+def cv_summary(X: np.ndarray, Y: np.ndarray, errors: dict) -> dict:
+    """:func:`cross_validate`'s figures from the held-out errors ``errors`` ({ridge: (n, K)}) of the scans'
+    deviations ``X`` (detected) and ``Y`` (true): each ridge's mean over the scans of their mean error, and the
+    detections' own ("as detected")."""
     out = {"as detected": float(np.nanmean(np.linalg.norm(X - Y, axis=2)))}
-    for r in ridges:
-        err = held_out_errors(X, Y, points, T, r, folds, seed, mirrored)
-        out[float(r)] = float(np.mean(np.nanmean(err, axis=1)))
+    out.update({r: float(np.mean(np.nanmean(err, axis=1))) for r, err in errors.items()})
     return out
 
 
@@ -281,9 +286,10 @@ def fit_training_scans(template, P_all: np.ndarray, G_all: np.ndarray, *, ridges
     X, Y = pairs(P_all, G_all)
     mirror_map = facemesh_mirror() if mirror else None
     both = pairs(mirror_landmarks(P_all, mirror_map), mirror_landmarks(G_all, mirror_map)) if mirror else None
-    cv = cross_validate(X, Y, points, T, ridges, mirrored=both)
+    errors = {float(r): held_out_errors(X, Y, points, T, r, mirrored=both) for r in ridges}
+    cv = cv_summary(X, Y, errors)
     ridge = min(ridges, key=lambda r: cv[float(r)])
-    spread = spread_of(held_out_errors(X, Y, points, T, ridge, mirrored=both))
+    spread = spread_of(errors[float(ridge)])
     info = {**(info or {}), "scans": len(X), "mirrored": bool(mirror),
             "cross_validation_mm": {str(k): round(v * 1e3, 4) for k, v in cv.items()}}
     if mirror:

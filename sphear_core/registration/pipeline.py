@@ -938,11 +938,10 @@ def refine_landmark_pairs(template, P: np.ndarray, surface_landmarks=None, group
     for g, w in relative.items():
         weight[members[g]] = np.maximum(weight[members[g]], w)
     if point_weights is not None:
-        point_weights = np.asarray(point_weights, np.float64)
+        from sphear_core.registration.nricp import check_weights
+
         check_shape(point_weights, "point_weights", (len(face),))
-        if not (np.isfinite(point_weights).all() and (point_weights >= 0).all()):
-            raise InputError("point_weights must be finite and >= 0")
-        weight = weight * point_weights
+        weight = weight * check_weights(point_weights, len(face), "point_weights")
     scale = np.full(len(face), np.inf)
     for g, sc in robust.items():
         scale[members[g]] = np.minimum(scale[members[g]], sc)
