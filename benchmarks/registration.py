@@ -485,7 +485,7 @@ def _scan_landmarks(template, tgt, args, seed: int):
         # oracle: the template's defined landmarks through the ground-truth correspondence
         return gt_landmarks(template, tgt, face, bary), {"source": "ground truth"}, face, bary
     P, lm_info = scan_landmarks_auto(tgt.vertices, tgt.faces, refine=args.refine, refine_steps=args.refine_steps,
-                                     seed=seed, correction=None if args.no_landmark_correction else "default")
+                                     seed=seed, correction=None if args.no_landmark_correction else _correction(template))
     lm = _template_landmarks(template, args)
     if lm is None:
         return P, lm_info, face, bary
@@ -498,20 +498,34 @@ def _icp_landmarks(template, args, P, lm_info: dict):
     ``--refine-landmark-robust``, each pair also weighed by how well the landmark correction places its
     landmark when it corrected them (``lm_info``), unless ``--no-refine-landmark-reliability``), or None when
     ``--refine-landmark-weight 0`` leaves the term out."""
-    from sphear_core.landmarks.correction import load_correction
     from sphear_core.registration.pipeline import icp_point_weights, refine_landmark_pairs
 
     if args.refine_landmark_weight <= 0:
         return None
     g = _icp_groups(args)
-    weights = None if args.no_refine_landmark_reliability else icp_point_weights(load_correction(template), lm_info)
+    weights = icp_point_weights(_correction(template), lm_info) if g["point_weights"] else None
     return refine_landmark_pairs(template, P, _template_landmarks(template, args), groups=g["groups"],
                                  robust=g["robust_m"], point_weights=weights)
 
 
+_CORRECTION: dict = {}
+
+
+def _correction(template):
+    """(Loaded once per process) the committed landmark correction for ``template``, None without one: the
+    automatic landmarks' (``_scan_landmarks``) and the ICP's point weights (``_icp_landmarks``)."""
+    from sphear_core.landmarks.correction import load_correction
+
+    if template.hash not in _CORRECTION:
+        _CORRECTION[template.hash] = load_correction(template)
+    return _CORRECTION[template.hash]
+
+
 def _icp_groups(args) -> dict:
     """The ICP's landmark ``groups`` {name: relative weight} and robust scales ``robust_m`` {name: m} the
-    command line asks for."""
+    command line asks for, and ``point_weights``: what weighs each corrected automatic landmark's pair
+    (:data:`POINT_WEIGHTS_SOURCE`; :func:`_icp_landmarks` applies it where a target's landmarks were
+    corrected), None for the group weights alone."""
     given = refine_landmark_options(args)  # None where not given: register()'s defaults
     groups, robust = given["refine_landmark_groups"], given["refine_landmark_robust"]
     return {"groups": dict(REFINE_LANDMARK_GROUPS if groups is None else groups),
