@@ -253,7 +253,8 @@ def run_target(template, ict, idx, variant, expression, args, cache: Path) -> di
                 marks = _icp_landmarks(template, args, P, done["landmarks"])
             for m in add:
                 done["methods"][m] = _derived(m, template, R, tgt, done["methods"]["sr"], marks,
-                                              args.refine_landmark_weight, _icp_groups(args), args.refine_prior,
+                                              args.refine_landmark_weight,
+                                              _icp_record(template, args, done["landmarks"]), args.refine_prior,
                                               save=cache / f"{name}_{m}.npy")
                 print(f"  {name} {m:10s} corr(face) {done['methods'][m]['corr_face_mean']:.3f} mm", flush=True)
             _write_json(out, done)
@@ -413,8 +414,9 @@ def _derived(method: str, template, R_sr, tgt, sr_metrics: dict, landmarks=None,
              save: Path | None = None) -> dict:
     """Metrics of the SR result projected onto the scan, as register(project="scan") does it
     (sr_proj), or refined by non-rigid ICP (:func:`refine_sr`, with the landmark pairs ``landmarks``
-    at ``landmark_weight``, made from the landmark ``groups`` (:func:`_icp_groups`), which are recorded
-    with the result, as is its smoothness ``prior``) and then projected, as register() does it by default
+    at ``landmark_weight``, made from the landmark ``groups`` (:func:`_icp_record`: what was asked for and
+    whether the pairs were weighed), which are recorded with the result, as is its smoothness ``prior``) and
+    then projected, as register() does it by default
     (sr_refine); gt_refine is the same ICP started from the ground truth (:func:`icp_start`). ``save``: where the
     result's vertices go (float32 .npy), as every other method's do, for re-evaluation (own_map_scores)."""
     from sphear_core.registration.pipeline import project_registration
@@ -498,14 +500,28 @@ def _icp_landmarks(template, args, P, lm_info: dict):
     ``--refine-landmark-robust``, each pair also weighed by how well the landmark correction places its
     landmark when it corrected them (``lm_info``), unless ``--no-refine-landmark-reliability``), or None when
     ``--refine-landmark-weight 0`` leaves the term out."""
-    from sphear_core.registration.pipeline import icp_point_weights, refine_landmark_pairs
+    from sphear_core.registration.pipeline import refine_landmark_pairs
 
     if args.refine_landmark_weight <= 0:
         return None
     g = _icp_groups(args)
-    weights = icp_point_weights(_correction(template), lm_info) if g["point_weights"] else None
     return refine_landmark_pairs(template, P, _template_landmarks(template, args), groups=g["groups"],
-                                 robust=g["robust_m"], point_weights=weights)
+                                 robust=g["robust_m"], point_weights=_point_weights(template, args, lm_info))
+
+
+def _point_weights(template, args, lm_info: dict):
+    """(478,) the weights of a target's ICP landmark pairs (pipeline.icp_point_weights), or None where
+    ``--no-refine-landmark-reliability`` leaves them out or the target's landmarks (``lm_info``) were not corrected."""
+    from sphear_core.registration.pipeline import icp_point_weights
+
+    return icp_point_weights(_correction(template), lm_info) if _icp_groups(args)["point_weights"] else None
+
+
+def _icp_record(template, args, lm_info: dict) -> dict:
+    """What a target's ICP result records of its landmark term: :func:`_icp_groups` (what the command line
+    asked for, checked against a cache) and ``point_weights_used``, whether its pairs were weighed (a target
+    whose landmarks the correction did not apply to has none, whatever was asked)."""
+    return {**_icp_groups(args), "point_weights_used": _point_weights(template, args, lm_info) is not None}
 
 
 _CORRECTION: dict = {}
@@ -600,7 +616,8 @@ def _run_target(template, ict, idx, variant, expression, args, name: str, out: P
         marks = _icp_landmarks(template, args, P, result["landmarks"])
         for d in derive:
             result["methods"][d] = _derived(d, template, R_sr, tgt, result["methods"]["sr"], marks,
-                                            args.refine_landmark_weight, _icp_groups(args), args.refine_prior,
+                                            args.refine_landmark_weight,
+                                            _icp_record(template, args, result["landmarks"]), args.refine_prior,
                                             save=out.with_name(f"{name}_{d}.npy"))
             print(f"  {name} {d:10s} corr(face) {result['methods'][d]['corr_face_mean']:.3f} mm", flush=True)
     _write_json(out, result)
@@ -860,6 +877,19 @@ def main(argv=None) -> int:
             print(f"  {variant} ({len(rs)}): " + "; ".join(
                 f"{LABELS[m]} {c['corr_face_mean']:.2f} / {c['s2t_skin_mean']:.3f} / {c['t2s_mean']:.3f}"
                 for m, c in cells.items()))
+    # the ICP results whose landmark pairs were asked to be weighed but were not (landmarks the correction did
+    # not apply to), and those that do not say (cached before stop 38)
+    for method in ICP_METHODS:
+        made = {r["name"]: (r["methods"][method].get("refine_landmarks") or {}) for r in results
+                if method in r["methods"]}
+        asked = {k: v for k, v in made.items() if v.get("point_weights")}
+        if asked:
+            unweighed = sorted(k for k, v in asked.items() if v.get("point_weights_used") is False)
+            unsaid = sum("point_weights_used" not in v for v in asked.values())
+            summary[f"{method}/point_weights"] = {"asked": len(asked), "not_used": unweighed, "not_recorded": unsaid}
+            print(f"{LABELS[method]}: point weights asked for on {len(asked)} targets, not used on "
+                  f"{len(unweighed)}{' (' + ', '.join(unweighed) + ': landmarks not corrected)' if unweighed else ''}"
+                  f"{f', not recorded on {unsaid} (cached before it was)' if unsaid else ''}")
     # heat-maps and landmark errors per source: ICT-FaceKit (exact ground truth), MakeHuman (a map's)
     for prefix, group in (("", [r for r in results if not r["variant"].startswith("mh_")]),
                           ("mh_", [r for r in results if r["variant"].startswith("mh_")])):

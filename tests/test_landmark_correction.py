@@ -388,6 +388,27 @@ def test_benchmark_refuses_a_cache_whose_icp_had_other_landmark_groups(tmp_path)
     assert bench._icp_groups(args)["point_weights"] is None
 
 
+def test_benchmark_records_per_target_whether_the_icp_pairs_were_weighed(template):
+    """What the command line asks for (point_weights) is the same on every target; whether a target's pairs were
+    weighed is recorded beside it (point_weights_used): not where the correction did not apply to its landmarks
+    (fewer than 90 % found), nor with --no-refine-landmark-reliability; the weights are the model's."""
+    import argparse
+
+    bench = _benchmark()
+    args = argparse.Namespace(refine_landmark_groups=None, refine_landmark_robust=None, landmarks="auto",
+                              no_landmark_correction=False, no_refine_landmark_reliability=False)
+    applied, skipped = {"correction": {"applied": True}}, {"correction": {"applied": False, "why": "too few"}}
+    rec = bench._icp_record(template, args, applied)
+    assert rec["point_weights"] == bench.POINT_WEIGHTS_SOURCE and rec["point_weights_used"] is True
+    assert np.array_equal(bench._point_weights(template, args, applied), bench._correction(template).point_weights())
+    rec = bench._icp_record(template, args, skipped)
+    assert rec["point_weights"] == bench.POINT_WEIGHTS_SOURCE and rec["point_weights_used"] is False
+    assert bench._point_weights(template, args, skipped) is None
+    args.no_refine_landmark_reliability = True
+    rec = bench._icp_record(template, args, applied)
+    assert rec["point_weights"] is None and rec["point_weights_used"] is False
+
+
 def test_benchmark_records_the_icp_prior_and_refuses_a_cache_made_with_another(tmp_path, monkeypatch):
     """The ICP's smoothness prior (--refine-prior) reaches the ICP and is recorded with each SR + ICP
     refine result; a cached one made with another prior is refused instead of mixed into the table,
