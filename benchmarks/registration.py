@@ -416,9 +416,9 @@ def _derived(method: str, template, R_sr, tgt, sr_metrics: dict, landmarks=None,
     (sr_proj), or refined by non-rigid ICP (:func:`refine_sr`, with the landmark pairs ``landmarks``
     at ``landmark_weight``, made from the landmark ``groups`` (:func:`_icp_record`: what was asked for and
     whether the pairs were weighed), which are recorded with the result, as is its smoothness ``prior``) and
-    then projected, as register() does it by default
-    (sr_refine); gt_refine is the same ICP started from the ground truth (:func:`icp_start`). ``save``: where the
-    result's vertices go (float32 .npy), as every other method's do, for re-evaluation (own_map_scores)."""
+    then projected, as register() does it by default (sr_refine); gt_refine is the same ICP started from the
+    ground truth (:func:`icp_start`). ``save``: where the result's vertices go (float32 .npy), as every other
+    method's do, for re-evaluation (own_map_scores)."""
     from sphear_core.registration.pipeline import project_registration
 
     t0 = time.time()
